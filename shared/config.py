@@ -12,6 +12,7 @@ same way.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import types
 from collections.abc import Mapping
@@ -69,7 +70,8 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
         if len(args) != len(value):
             raise ConfigError(where, key, f"must have {len(args)} items, got {len(value)}")
         return tuple(
-            _convert(a, v, where, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+            _convert(a, v, where, f"{key}[{i}]")
+            for i, (a, v) in enumerate(zip(args, value, strict=True))
         )
     if origin is dict:
         kt, vt = get_args(tp)
@@ -159,10 +161,17 @@ def load_yaml(path: str | Path) -> Mapping[str, Any]:
         raise ConfigError(str(p), "", "file not found") from None
     except OSError as exc:
         raise ConfigError(str(p), "", f"cannot read: {exc.strerror}") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(str(p), "", f"not valid YAML: {exc}") from exc
+    if p.suffix == ".json":
+        # YAML 1.1 would read JSON's 1e-06 as a string; JSON files get the JSON parser.
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            raise ConfigError(str(p), "", f"not valid JSON: {exc}") from exc
+    else:
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(str(p), "", f"not valid YAML: {exc}") from exc
     if data is None:
         return {}
     if not isinstance(data, Mapping):

@@ -1,0 +1,458 @@
+"""`hil run`: start the embedded Zenoh router and every service as its own process, clock the
+run, record what the harness needs, stop everything, and write the results.
+
+The launcher is the run's only fixed point: it opens a Zenoh session in router mode on a free
+loopback port (read back from the admin space, so no port is guessed), hands that locator to
+each service, waits for every service's liveliness token, and then either drives the lockstep
+clock or, in realtime, broadcasts the epoch and watches. Every child gets a death signal tied
+to the launcher, and the launcher stops them all on any exit path (end of run, Ctrl-C, a
+crashed service, a stalled service, an exception), so no process of the run is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from hil.scenario import Scenario
+from services.acquisition.service import AcquisitionService
+from services.controller.service import ControllerService
+from services.localizer.service import LocalizerService
+from services.modem.service import ModemService
+from services.plant.service import PlantService
+from services.ship.service import ShipService
+from shared.bus import Bus, BusConfig, query_json, session_locators
+from shared.protocol import (
+    SERVICES,
+    TOPICS,
+    TOPICS_BY_ID,
+    ClockTick,
+    DecodeError,
+    Done,
+    alive_key,
+    decode,
+    done_key,
+    status_key,
+)
+from shared.runtime import RuntimeConfig, Service, write_service_config
+
+log = logging.getLogger(__name__)
+
+SERVICE_CLASSES: dict[str, type[Service[Any]]] = {
+    cls.NAME: cls
+    for cls in (
+        ShipService,
+        PlantService,
+        AcquisitionService,
+        LocalizerService,
+        ControllerService,
+        ModemService,
+    )
+}
+RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
+
+
+class RunError(RuntimeError):
+    """The run could not complete; the message says which service and why."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to launch (not what to simulate: that is the :class:`Scenario`)."""
+
+    out_dir: Path
+    external: tuple[str, ...] = ()
+    wait_external_s: float | None = None
+    progress: bool = True
+    startup_timeout_s: float = 30.0
+    prefix: str = "hil"
+    vehicle: str = "auv1"
+    python: str = sys.executable
+    service_env: dict[str, str] = field(default_factory=dict)
+    on_ready: Callable[[str], None] | None = None
+
+
+@dataclass
+class RunRecord:
+    """What the harness collected: decoded messages per recorded topic, and service status."""
+
+    messages: dict[str, list[Any]]
+    statuses: dict[str, dict[str, Any]]
+    pids: dict[str, int]
+    wall_s: float
+    sim_s: float
+    ticks: int
+    router_locator: str
+    rejected_by_harness: int = 0
+
+
+def _child_env(extra: dict[str, str]) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(extra)
+    env["HIL_PARENT_PID"] = str(os.getpid())
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+class Launcher:
+    """One run: see the module docstring. Use :meth:`run`, which always cleans up."""
+
+    def __init__(self, scenario: Scenario, opts: RunOptions) -> None:
+        self.sc = scenario
+        self.opts = opts
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self.alive: set[str] = set()
+        self.alive_lock = threading.Lock()
+        self.bus: Bus | None = None
+        self.recorded: dict[str, list[bytes]] = {t: [] for t in RECORDED}
+        self.dones: dict[str, Done | None] = {s: None for s in SERVICES}
+        self.stopping = False
+        self._alive_sub: Any = None
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _progress(self, text: str) -> None:
+        if self.opts.progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+        self.inbox.put(("\x00alive", name.encode()))
+
+    def _dead_services(self) -> list[str]:
+        return [
+            f"{name} (exit code {p.returncode})"
+            for name, p in self.procs.items()
+            if p.poll() is not None
+        ]
+
+    def _log_tail(self, name: str, lines: int = 8) -> str:
+        path = self.opts.out_dir / "logs" / f"{name}.log"
+        try:
+            text = path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + s for s in text[-lines:])
+
+    # -- start --------------------------------------------------------------------------------
+    def _open_router(self) -> str:
+        cfg = BusConfig(
+            prefix=self.opts.prefix,
+            vehicle=self.opts.vehicle,
+            mode="router",
+            listen=("tcp/127.0.0.1:0",),
+        )
+        self.bus = Bus(cfg, "harness")
+        locs = [loc for loc in session_locators(self.bus.session) if "127.0.0.1" in loc]
+        if not locs:
+            raise RunError("the embedded Zenoh router is not listening on 127.0.0.1")
+        locator = locs[0]
+        self._alive_sub = self.bus.session.liveliness().declare_subscriber(
+            alive_key(self.opts.prefix, self.opts.vehicle, "*"), self._on_alive, history=True
+        )
+        for name in RECORDED:
+            self.bus.subscribe(
+                TOPICS[name].key(self.opts.prefix, self.opts.vehicle), name, self.inbox
+            )
+        for s in SERVICES:
+            self.bus.subscribe(
+                done_key(self.opts.prefix, self.opts.vehicle, s), "\x00done:" + s, self.inbox
+            )
+        return locator
+
+    def _service_config(self, name: str) -> Any:
+        return getattr(self.sc, name)
+
+    def _spawn(self, locator: str, epoch: float) -> None:
+        cfg_dir = self.opts.out_dir / "config"
+        log_dir = self.opts.out_dir / "logs"
+        cfg_dir.mkdir(parents=True, exist_ok=True)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        bus = BusConfig(
+            prefix=self.opts.prefix, vehicle=self.opts.vehicle, mode="client", connect=(locator,)
+        )
+        for name in SERVICES:
+            runtime = RuntimeConfig(
+                clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
+            )
+            path = cfg_dir / f"{name}.json"
+            write_service_config(
+                path, self._service_config(name), bus, runtime, self.sc.faults or None
+            )
+            if name in self.opts.external:
+                continue
+            logf = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - owned by the child
+            self.procs[name] = subprocess.Popen(
+                [self.opts.python, "-m", f"services.{name}", "--config", str(path)],
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=_child_env(self.opts.service_env),
+                start_new_session=True,  # Ctrl-C reaches the launcher, which stops them in order
+            )
+            logf.close()
+
+    def _wait_alive(self) -> None:
+        need = set(SERVICES)
+        t_start = time.monotonic()
+        t_report = t_start
+        limit = self.opts.startup_timeout_s
+        if self.opts.external and self.opts.wait_external_s is not None:
+            limit = self.opts.wait_external_s
+        while True:
+            with self.alive_lock:
+                missing = sorted(need - self.alive)
+            if not missing:
+                return
+            dead = self._dead_services()
+            if dead:
+                name = dead[0].split(" ")[0]
+                raise RunError(f"service {dead[0]} died while starting:\n{self._log_tail(name)}")
+            now = time.monotonic()
+            external_missing = [m for m in missing if m in self.opts.external]
+            if now - t_report >= 3.0 and external_missing:
+                self._progress(
+                    "waiting for external "
+                    + ", ".join(external_missing)
+                    + f" to announce itself on {alive_key(self.opts.prefix, self.opts.vehicle, '<name>')}"
+                    f" ({now - t_start:.0f} s)"
+                )
+                t_report = now
+            waits_forever = bool(external_missing) and self.opts.wait_external_s is None
+            if not waits_forever and now - t_start > limit:
+                what = ", ".join(missing)
+                raise RunError(f"gave up after {limit:.0f} s waiting for {what} to announce itself")
+            time.sleep(0.02)
+
+    # -- clocks -------------------------------------------------------------------------------
+    def _drain(self, block_s: float) -> tuple[str, bytes] | None:
+        try:
+            item = self.inbox.get(timeout=block_s)
+        except queue.Empty:
+            return None
+        tag, payload = item
+        if tag.startswith("\x00done:"):
+            who = tag[6:]
+            try:
+                d = decode(payload, Done)
+            except DecodeError:
+                return item
+            prev = self.dones[who]
+            if prev is None or d.tick > prev.tick:
+                self.dones[who] = d
+        elif tag in self.recorded:
+            self.recorded[tag].append(payload)
+        return item
+
+    def _done_tick(self, name: str) -> int:
+        d = self.dones[name]
+        return -1 if d is None else d.tick
+
+    def _recording_complete(self) -> bool:
+        """True when every recorded message the services say they put has arrived."""
+        for d in self.dones.values():
+            if d is None:
+                continue
+            for tid, count in d.counts().items():
+                name = TOPICS_BY_ID[tid].name
+                if name in self.recorded and len(self.recorded[name]) < count:
+                    return False
+        return True
+
+    def _lockstep(self, n_ticks: int) -> int:
+        assert self.bus is not None
+        tick_pub = self.bus.publisher(TOPICS["tick"])
+        dt = self.sc.dt_s
+        stall = self.sc.stall_timeout_s
+        t_wall0 = time.monotonic()
+        next_report = 0.0
+        for k in range(n_ticks + 1):
+            t_s = k * dt
+            tick_pub.publish(ClockTick(seq=0, t_s=t_s, tick=k, dt_s=dt))
+            t_issue = time.monotonic()
+            last_check = t_issue
+            while True:
+                pending = [s for s in SERVICES if self._done_tick(s) < k]
+                if not pending:
+                    break
+                self._drain(0.05)
+                now = time.monotonic()
+                if now - last_check > 0.05:
+                    last_check = now
+                    dead = self._dead_services()
+                    if dead:
+                        name = dead[0].split(" ")[0]
+                        raise RunError(
+                            f"service {dead[0]} died at t = {t_s:.2f} s (tick {k}):\n"
+                            f"{self._log_tail(name)}"
+                        )
+                    if now - t_issue > stall:
+                        with self.alive_lock:
+                            gone = [s for s in pending if s not in self.alive]
+                        extra = f" ({', '.join(gone)} not alive)" if gone else ""
+                        raise RunError(
+                            f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
+                            f"{', '.join(pending)} within {stall:g} s{extra}"
+                        )
+            if self.opts.progress and t_s >= next_report:
+                wall = time.monotonic() - t_wall0
+                self._progress(
+                    f"  t = {t_s:6.1f} / {self.sc.duration_s:g} s   "
+                    f"wall {wall:6.1f} s   rtf {t_s / wall if wall > 0 else 0:6.1f}"
+                )
+                next_report += max(self.sc.duration_s / 10, dt)
+        return n_ticks + 1
+
+    def _realtime(self, epoch: float) -> int:
+        assert self.bus is not None
+        tick_pub = self.bus.publisher(TOPICS["tick"])
+        k = 0
+        next_beat = epoch
+        next_report = epoch
+        end = epoch + self.sc.duration_s
+        while True:
+            now = time.monotonic()
+            if now >= end:
+                break
+            if now >= next_beat:
+                # A time beacon for services that join late; realtime services keep their own time.
+                tick_pub.publish(ClockTick(seq=0, t_s=now - epoch, tick=k, dt_s=self.sc.dt_s))
+                k += 1
+                next_beat += 1.0
+            if now >= next_report:
+                self._progress(f"  t = {now - epoch:6.1f} / {self.sc.duration_s:g} s (realtime)")
+                next_report += max(self.sc.duration_s / 10, 1.0)
+            dead = self._dead_services()
+            if dead:
+                name = dead[0].split(" ")[0]
+                raise RunError(
+                    f"service {dead[0]} died at t = {now - epoch:.2f} s:\n{self._log_tail(name)}"
+                )
+            self._drain(min(0.05, max(end - now, 0.0)))
+        return int(self.sc.duration_s / self.sc.dt_s)
+
+    # -- stop ---------------------------------------------------------------------------------
+    def _collect_status(self) -> dict[str, dict[str, Any]]:
+        assert self.bus is not None
+        out: dict[str, dict[str, Any]] = {}
+        for name in SERVICES:
+            for reply in query_json(
+                self.bus.session, status_key(self.opts.prefix, self.opts.vehicle, name), 2.0
+            ):
+                out[name] = reply
+        return out
+
+    def _stop_all(self) -> None:
+        self.stopping = True
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + 5.0
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5.0)
+
+    # -- run ----------------------------------------------------------------------------------
+    def run(self) -> RunRecord:
+        """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
+        self.opts.out_dir.mkdir(parents=True, exist_ok=True)
+        t_wall0 = time.monotonic()
+        try:
+            locator = self._open_router()
+            self._spawn(locator, 0.0)
+            self._progress(
+                f"started {len(self.procs)} services ({self.sc.clock} clock) on {locator}"
+                + (
+                    f"; waiting for external {', '.join(self.opts.external)}"
+                    if self.opts.external
+                    else ""
+                )
+            )
+            self._wait_alive()
+            if self.opts.on_ready is not None:
+                self.opts.on_ready(locator)
+            n_ticks = int(round(self.sc.duration_s / self.sc.dt_s))
+            t_run0 = time.monotonic()
+            if self.sc.clock == "lockstep":
+                ticks = self._lockstep(n_ticks)
+            else:
+                epoch = time.monotonic()
+                ticks = self._realtime(epoch)
+            wall = time.monotonic() - t_run0
+            # Let the last messages arrive, then ask everyone for their counters.
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end and not self._recording_complete():
+                self._drain(0.02)
+            if self.sc.clock == "realtime":
+                end = time.monotonic() + 0.2
+                while time.monotonic() < end:
+                    self._drain(0.02)
+            statuses = self._collect_status()
+            while self._drain(0.0) is not None:
+                pass
+            pids = {n: p.pid for n, p in self.procs.items()}
+            for n, st in statuses.items():
+                pids.setdefault(n, int(st.get("pid", 0)))
+        finally:
+            self._stop_all()
+            if self.bus is not None:
+                try:
+                    self.bus.close()
+                except Exception as exc:  # closing must never mask the run's own error
+                    log.warning("closing the router session failed: %s", exc)
+        messages: dict[str, list[Any]] = {}
+        bad = 0
+        for name, payloads in self.recorded.items():
+            out = []
+            for p in payloads:
+                try:
+                    out.append(decode(p, TOPICS[name].message))
+                except DecodeError:
+                    bad += 1
+            messages[name] = out
+        return RunRecord(
+            messages=messages,
+            statuses=statuses,
+            pids=pids,
+            wall_s=wall,
+            sim_s=self.sc.duration_s,
+            ticks=ticks,
+            router_locator=locator,
+            rejected_by_harness=bad,
+        )
+
+
+def run_scenario(scenario: Scenario, opts: RunOptions) -> RunRecord:
+    """Run ``scenario`` with ``opts`` (see :class:`Launcher`)."""
+    return Launcher(scenario, opts).run()
+
+
+def dump_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+
+
+__all__: Sequence[str] = ("RunError", "RunOptions", "RunRecord", "run_scenario")

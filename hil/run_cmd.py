@@ -1,0 +1,208 @@
+"""`hil run SCENARIO`: one full multi-process run, with metrics, series and a figure."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from hil.launcher import RunError, RunOptions, RunRecord, dump_json, run_scenario
+from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
+from hil.scenario import Scenario, load_scenario
+from shared.config import ConfigError, to_mapping
+from shared.protocol import SERVICES
+
+METRIC_KEYS = (
+    "t_a_s",
+    "t_b_s",
+    "restore_s",
+    "rmse_x_m",
+    "rmse_y_m",
+    "rmse_theta_rad",
+    "time_in_cone_frac",
+    "bits_delivered",
+    "mean_bitrate_bps",
+    "loc_rmse_m",
+    "controller",
+    "clock",
+    "seed",
+    "sim_s",
+    "wall_s",
+    "services",
+)
+
+
+def apply_cli(
+    sc: Scenario,
+    controller: str | None,
+    clock: str | None,
+    seed: int | None,
+    duration: float | None,
+) -> Scenario:
+    """Scenario with the command-line overrides applied (validated again)."""
+    changes: dict[str, Any] = {}
+    if controller is not None:
+        changes["controller"] = replace(sc.controller, law=controller)
+    if clock is not None:
+        changes["clock"] = clock
+    if seed is not None:
+        changes["seed"] = seed
+    if duration is not None:
+        changes["duration_s"] = duration
+    return replace(sc, **changes) if changes else sc
+
+
+def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]:
+    """metrics.json content (keys :data:`METRIC_KEYS` plus issue-specific extras) and series."""
+    series = build_series(rec.messages)
+    m = compute_metrics(sc, series, rec.messages)
+    services = []
+    for name in SERVICES:
+        st = rec.statuses.get(name, {})
+        services.append(
+            {
+                "name": name,
+                "pid": rec.pids.get(name, st.get("pid")),
+                "published": int(st.get("published", 0)),
+                "received": int(st.get("received", 0)),
+                "rejected": int(st.get("rejected", 0)),
+            }
+        )
+    ctrl = rec.statuses.get("controller", {})
+    doc: dict[str, Any] = {
+        "t_a_s": m["t_a_s"],
+        "t_b_s": m["t_b_s"],
+        "restore_s": m["restore_s"],
+        "rmse_x_m": m["rmse_x_m"],
+        "rmse_y_m": m["rmse_y_m"],
+        "rmse_theta_rad": m["rmse_theta_rad"],
+        "time_in_cone_frac": m["time_in_cone_frac"],
+        "bits_delivered": m["bits_delivered"],
+        "mean_bitrate_bps": m["mean_bitrate_bps"],
+        "loc_rmse_m": m["loc_rmse_m"],
+        "controller": sc.controller.law,
+        "clock": sc.clock,
+        "seed": sc.seed,
+        "sim_s": rec.sim_s,
+        "wall_s": rec.wall_s,
+        "services": services,
+        "mpc_failures": int(ctrl.get("mpc_failures", 0)),
+    }
+    return doc, series
+
+
+def summary_table(doc: dict[str, Any]) -> str:
+    """Human-readable end-of-run summary."""
+
+    def fmt(v: Any, unit: str = "") -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}{unit}"
+        return f"{v}{unit}"
+
+    rows = [
+        ("controller / clock / seed", f"{doc['controller']} / {doc['clock']} / {doc['seed']}"),
+        ("cone arrival t_a", fmt(doc["t_a_s"], " s")),
+        ("link established t_b", fmt(doc["t_b_s"], " s")),
+        ("restore time", fmt(doc["restore_s"], " s")),
+        (
+            "RMSE x / y / theta",
+            f"{fmt(doc['rmse_x_m'])} m / {fmt(doc['rmse_y_m'])} m / "
+            f"{fmt(doc['rmse_theta_rad'])} rad",
+        ),
+        ("time in cone", fmt(100 * doc["time_in_cone_frac"], " %")),
+        ("bits delivered", fmt(doc["bits_delivered"], " bit")),
+        ("mean bit rate", fmt(doc["mean_bitrate_bps"] / 1e6, " Mbit/s")),
+        ("localisation RMSE", fmt(doc["loc_rmse_m"], " m")),
+        (
+            "simulated / wall",
+            f"{doc['sim_s']:g} s / {doc['wall_s']:.2f} s "
+            f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
+        ),
+    ]
+    w = max(len(r[0]) for r in rows)
+    lines = [f"  {k:<{w}}  {v}" for k, v in rows]
+    lines.append(f"  {'service':<12} {'pid':>8} {'published':>10} {'received':>10} {'rejected':>9}")
+    for s in doc["services"]:
+        lines.append(
+            f"  {s['name']:<12} {s['pid'] or 0:>8} {s['published']:>10} {s['received']:>10} "
+            f"{s['rejected']:>9}"
+        )
+    return "\n".join(lines)
+
+
+def execute(
+    sc: Scenario,
+    out_dir: Path,
+    *,
+    progress: bool = True,
+    external: tuple[str, ...] = (),
+    wait_s: float | None = None,
+) -> dict[str, Any]:
+    """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_json(out_dir / "scenario.json", to_mapping(sc))
+    rec = run_scenario(
+        sc,
+        RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s),
+    )
+    doc, series = metrics_document(sc, rec)
+    dump_json(out_dir / "metrics.json", doc)
+    write_series_csv(out_dir / "series.csv", series)
+    plot_runs(
+        out_dir / "figure.png",
+        {sc.controller.law: series},
+        sc,
+        title=f"{sc.name}: {sc.controller.law}, {sc.clock}, seed {sc.seed}",
+    )
+    return doc
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a scenario as separate processes over Zenoh",
+        description=(
+            "Start an embedded Zenoh router and the six services (ship, plant, acquisition, "
+            "localizer, controller, modem) as separate processes, run SCENARIO, stop them all, "
+            "and write metrics.json, series.csv, figure.png and the logs to --out."
+        ),
+    )
+    p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
+    p.add_argument("--controller", choices=["pd", "mpc"], help="control law (default: scenario's)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: lockstep)")
+    p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def default_out(name: str, suffix: str = "") -> Path:
+    return Path("runs") / f"{name}{suffix}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        sc = apply_cli(
+            load_scenario(args.scenario), args.controller, args.clock, args.seed, args.duration
+        )
+    except ConfigError as exc:
+        print(f"hil run: bad scenario: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or default_out(sc.name)
+    try:
+        doc = execute(sc, out, progress=not args.quiet)
+    except RunError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("hil run: interrupted; every service has been stopped", file=sys.stderr)
+        return 130
+    print(summary_table(doc))
+    print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
+    return 0

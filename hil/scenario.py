@@ -1,0 +1,99 @@
+"""Scenarios: one YAML file configures every service of a run, validated strictly on load.
+
+A scenario's top-level keys are those of :class:`Scenario`; each service section takes exactly
+the fields of that service's config dataclass (``services/<name>/service.py``). Unknown keys,
+wrong types and out-of-range values stop the run with the file, the dotted key and the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from services.acquisition.service import AcquisitionConfig
+from services.controller.service import ControllerConfig
+from services.localizer.service import LocalizerServiceConfig
+from services.modem.service import ModemConfig
+from services.plant.service import PlantConfig
+from services.ship.service import ShipConfig
+from shared.config import ConfigError, from_mapping, load_yaml, require
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Which part of the run the RMSE is taken over (Section IV: "a given interval")."""
+
+    rmse_from_s: float = 0.0
+    rmse_to_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything one run needs; see ``hil/scenarios/*.yaml`` for annotated examples."""
+
+    name: str = "custom"
+    description: str = ""
+    duration_s: float = 100.0
+    seed: int = 1
+    dt_s: float = 0.05
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    stall_timeout_s: float = 2.0
+    ship: ShipConfig = field(default_factory=ShipConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    localizer: LocalizerServiceConfig = field(default_factory=LocalizerServiceConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    modem: ModemConfig = field(default_factory=ModemConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    faults: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        require(0 < self.duration_s <= 86400, "duration_s", "must be in (0, 86400] s")
+        require(self.seed >= 0, "seed", "must be >= 0")
+        require(abs(self.dt_s - 0.05) < 1e-12 or self.dt_s > 0, "dt_s", "must be > 0")
+        ch = self.acquisition.channel
+        window = ch.n_samples / ch.fs_hz
+        require(
+            abs(window - self.dt_s) < 1e-9,
+            "dt_s",
+            f"the control period must equal one buffer (n_samples / fs_hz = {window} s)",
+        )
+        require(self.stall_timeout_s > 0, "stall_timeout_s", "must be > 0")
+
+    @property
+    def disturbance_t_s(self) -> float | None:
+        """Start of the first disturbance impulse, for the restore-time metric."""
+        ds = self.plant.disturbances
+        return min(d.t_s for d in ds) if ds else None
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+
+BUILTIN = ("nominal", "disturbance")
+
+
+def builtin_path(name: str) -> Path:
+    """Path of a built-in scenario file shipped in ``hil/scenarios``."""
+    return Path(str(resources.files("hil") / "scenarios" / f"{name}.yaml"))
+
+
+def load_scenario(ref: str) -> Scenario:
+    """Load a scenario from a YAML path or the name of a built-in one.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the dotted key and the reason.
+    """
+    path = Path(ref)
+    if not path.suffix and not path.exists():
+        if ref not in BUILTIN:
+            raise ConfigError(
+                ref, "", f"no such file, and not a built-in scenario ({', '.join(BUILTIN)})"
+            )
+        path = builtin_path(ref)
+    data = load_yaml(path)
+    return from_mapping(Scenario, data, where=str(path))

@@ -1,0 +1,120 @@
+"""Localizer service: Algorithm 1 on each buffer, optional Kalman smoothing (adapter)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from services.localizer.core import LocalizerConfig, localize, window_mid_time_s
+from services.localizer.kalman import KalmanConfig, RelativeKalman
+from shared.config import require
+from shared.geometry import rotation_2d
+from shared.protocol import AcqBuffer, Fix, FixReasonCode, Message, NavSensors
+from shared.runtime import Service
+
+
+@dataclass(frozen=True)
+class LocalizerServiceConfig:
+    """Algorithm 1 settings, the smoother, and how old or disordered a buffer may be."""
+
+    core: LocalizerConfig = field(default_factory=LocalizerConfig)
+    smoothing: bool = True
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    max_buffer_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        require(self.max_buffer_age_s > 0, "max_buffer_age_s", "must be > 0")
+
+
+class LocalizerService(Service[LocalizerServiceConfig]):
+    """Turns acquisition buffers into relative-position fixes; sees no truth topic."""
+
+    NAME = "localizer"
+    INPUTS = ("buffer", "nav")
+    OUTPUTS = ("fix",)
+    SAME_TICK = ("acquisition", "plant")
+    REALTIME_TRIGGER = "buffer"
+    CONFIG: ClassVar[type] = LocalizerServiceConfig
+
+    def __init__(self, cfg: LocalizerServiceConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(cfg, runtime, out)
+        self.pending: list[AcqBuffer] = []
+        self.nav: NavSensors | None = None
+        self.last_seq = 0
+        self.last_t_s = -np.inf
+        self.kf = RelativeKalman(cfg.kalman) if cfg.smoothing else None
+        self.counts = {"fixes": 0, "valid": 0, "stale": 0, "out_of_order": 0, "gated": 0}
+
+    def on_message(self, topic: str, msg: Message) -> None:
+        if isinstance(msg, NavSensors):
+            self.nav = msg
+        elif isinstance(msg, AcqBuffer):
+            if msg.seq <= self.last_seq or msg.t_s <= self.last_t_s:
+                self.counts["out_of_order"] += 1
+                return
+            self.pending.append(msg)
+
+    def step(self, t_s: float, k: int) -> None:
+        pending, self.pending = self.pending, []
+        for buf in pending:
+            if buf.t_s < t_s - self.cfg.max_buffer_age_s:
+                self.counts["stale"] += 1
+                continue
+            self._process(buf)
+
+    def _process(self, buf: AcqBuffer) -> None:
+        self.last_seq, self.last_t_s = buf.seq, buf.t_s
+        if self.nav is None:
+            return  # depth and heading are needed for eq (21) and the world rotation
+        nav = self.nav
+        fix = localize(buf.samples, nav.depth_m, self.cfg.core, buf.gain, clipped=buf.clipped)
+        t_mid = window_mid_time_s(buf.t0_s, buf.n_samples, buf.fs_hz)
+        e_b, cov = fix.e_b_m, fix.cov_e_m2
+        reason = int(fix.reason)
+        valid = fix.valid
+        vel_w = np.zeros(2)
+        smoothed = 0
+        if self.kf is not None:
+            rot = rotation_2d(nav.heading_rad)
+            if valid:
+                res = self.kf.update(t_mid, rot @ e_b, rot @ cov @ rot.T)
+                if not res.accepted:
+                    self.counts["gated"] += 1
+                    valid, reason = False, int(FixReasonCode.GATED)
+            else:
+                res = self.kf.predict_to(t_mid)
+            if res is not None and self.kf.initialized:
+                e_b = rot.T @ res.x[:2]
+                cov = rot.T @ res.P[:2, :2] @ rot
+                vel_w = res.x[2:4]
+                smoothed = 1
+        self.counts["fixes"] += 1
+        self.counts["valid"] += int(valid)
+        self.out.publish(
+            "fix",
+            Fix(
+                seq=0,
+                t_s=t_mid,
+                buffer_seq=buf.seq,
+                valid=int(valid),
+                reason=reason,
+                smoothed=smoothed,
+                alpha_rad=fix.alpha_rad,
+                beta_rad=fix.beta_rad,
+                snr_db=fix.snr_db,
+                range_m=fix.range_m,
+                e_x_m=float(e_b[0]),
+                e_y_m=float(e_b[1]),
+                cov_xx=float(cov[0, 0]),
+                cov_xy=float(cov[0, 1]),
+                cov_yy=float(cov[1, 1]),
+                vx_w_mps=float(vel_w[0]),
+                vy_w_mps=float(vel_w[1]),
+                heading_rad=nav.heading_rad,
+            ),
+        )
+
+    def status(self) -> dict[str, object]:
+        return dict(self.counts)

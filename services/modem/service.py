@@ -1,0 +1,105 @@
+"""Optical modem service: link budget (eqs 5-10), connectivity cone, data delivery (adapter)."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from services.modem.core import OpticalLinkConfig, link_budget
+from shared.config import require
+from shared.protocol import AuvState, DataChunk, LinkStatus, Message, ShipState
+from shared.runtime import Service
+
+
+@dataclass(frozen=True)
+class ModemConfig:
+    """Optical link parameters (Table I) and the modem's transmit queue limit.
+
+    Data offered on ``modem/tx`` is queued (up to ``queue_limit_bytes``; beyond it a chunk is
+    refused and counted, never silently lost) and delivered on ``modem/rx`` while the link is
+    up, at the link's bit rate.
+    """
+
+    optical: OpticalLinkConfig = field(default_factory=OpticalLinkConfig)
+    queue_limit_bytes: int = 64 << 20
+
+    def __post_init__(self) -> None:
+        require(self.queue_limit_bytes > 0, "queue_limit_bytes", "must be > 0")
+
+
+class ModemService(Service[ModemConfig]):
+    """Publishes the optical link status each period and forwards data while the link is up."""
+
+    NAME = "modem"
+    INPUTS = ("ship_truth", "auv_truth", "data_tx")
+    OUTPUTS = ("link", "data_rx")
+    SAME_TICK = ("ship", "plant")
+    REALTIME_TRIGGER = "auv_truth"
+    CONFIG: ClassVar[type] = ModemConfig
+
+    def __init__(self, cfg: ModemConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(cfg, runtime, out)
+        self.ship: ShipState | None = None
+        self.auv: AuvState | None = None
+        self.t_prev_s: float | None = None
+        self.bits = 0.0
+        self.credit_bits = 0.0
+        self.queue: deque[DataChunk] = deque()
+        self.queued_bytes = 0
+        self.counts = {"chunks_in": 0, "chunks_out": 0, "chunks_refused": 0}
+
+    def on_message(self, topic: str, msg: Message) -> None:
+        if isinstance(msg, ShipState):
+            self.ship = msg
+        elif isinstance(msg, AuvState):
+            self.auv = msg
+        elif isinstance(msg, DataChunk):
+            if self.queued_bytes + msg.n_bytes > self.cfg.queue_limit_bytes:
+                self.counts["chunks_refused"] += 1
+                return
+            self.queue.append(msg)
+            self.queued_bytes += msg.n_bytes
+            self.counts["chunks_in"] += 1
+
+    def step(self, t_s: float, k: int) -> None:
+        ship, auv = self.ship, self.auv
+        if ship is None or auv is None:
+            return
+        link = link_budget((ship.x_m, ship.y_m), (auv.x_m, auv.y_m), auv.depth_m, self.cfg.optical)
+        dt = 0.0 if self.t_prev_s is None else max(t_s - self.t_prev_s, 0.0)
+        self.t_prev_s = t_s
+        # Bits delivered over the period that ends now, at the rate seen at its end.
+        if link.link_up:
+            self.bits += link.bitrate_bps * dt
+            self.credit_bits += link.bitrate_bps * dt
+            self._deliver(t_s)
+        else:
+            self.credit_bits = 0.0
+        self.out.publish(
+            "link",
+            LinkStatus(
+                seq=0,
+                t_s=t_s,
+                d_m=link.d_m,
+                psi_rad=link.psi_rad,
+                p_r_w=link.p_r_w,
+                bitrate_bps=link.bitrate_bps,
+                bits_delivered=self.bits,
+                in_cone=int(link.in_cone),
+                link_up=int(link.link_up),
+            ),
+        )
+
+    def _deliver(self, t_s: float) -> None:
+        while self.queue and self.queue[0].n_bytes * 8 <= self.credit_bits:
+            chunk = self.queue.popleft()
+            self.credit_bits -= chunk.n_bytes * 8
+            self.queued_bytes -= chunk.n_bytes
+            self.out.publish("data_rx", chunk.replace(t_s=t_s))
+            self.counts["chunks_out"] += 1
+        if not self.queue:
+            self.credit_bits = 0.0
+
+    def status(self) -> dict[str, object]:
+        return {**self.counts, "queued_bytes": self.queued_bytes, "bits_delivered": self.bits}

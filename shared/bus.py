@@ -1,0 +1,293 @@
+"""The message bus over zenoh-python: sessions, publishers, subscriptions, liveliness, status.
+
+Every service and the launcher talk through :class:`Bus`. It
+
+* opens a Zenoh session with multicast scouting off and only the endpoints it is given (the
+  launcher hands out loopback endpoints; a lab network would hand out its own);
+* numbers every published message per topic (the header ``seq``) and counts what it publishes;
+* delivers received payloads into one :class:`queue.SimpleQueue` (never blocks the Zenoh
+  thread: a slow service cannot stall the session) for the service's single main thread, where
+  they are decoded and validated; rejects are counted per reason;
+* declares the service's liveliness token and answers its status query as JSON;
+* passes every outgoing message through the topic's :class:`~shared.faults.Impairment` (if
+  any), so fault injection needs no code in the services.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import zenoh
+
+from shared.config import require
+from shared.protocol import (
+    Message,
+    Topic,
+    alive_key,
+    status_key,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where and how to reach the Zenoh network.
+
+    ``connect``/``listen`` are Zenoh locators (``tcp/127.0.0.1:7447``); ``mode`` is the Zenoh
+    session mode. ``prefix`` and ``vehicle`` start every key (``prefix/vehicle/...``).
+    """
+
+    prefix: str = "hil"
+    vehicle: str = "auv1"
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    lowlatency: bool = False
+
+    def __post_init__(self) -> None:
+        require(bool(self.prefix) and "/" not in self.prefix, "prefix", "one non-empty chunk")
+        require(bool(self.vehicle) and "/" not in self.vehicle, "vehicle", "one non-empty chunk")
+        for ep in (*self.connect, *self.listen):
+            require("/" in ep, "endpoints", f"{ep!r} is not a locator like tcp/127.0.0.1:7447")
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """A zenoh.Config that never scouts by multicast and uses only the given endpoints."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(cfg.mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    c.insert_json5("adminspace/enabled", "true")
+    c.insert_json5("open/return_conditions/connect_scouted", "false")
+    # Detect a frozen peer in about 1 s instead of the 10 s default (ZENOH_NOTES.md).
+    c.insert_json5("transport/link/tx/lease", "1000")
+    c.insert_json5("transport/link/tx/keep_alive", "4")
+    if cfg.lowlatency:
+        c.insert_json5("transport/unicast/lowlatency", "true")
+        c.insert_json5("transport/unicast/qos/enabled", "false")
+    return c
+
+
+def session_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:
+    """Locators a session actually listens on, read from its admin space."""
+    zid = str(session.info.zid())
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(f"@/{zid}/**", timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                info = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if isinstance(info, dict) and info.get("locators"):
+                return [str(x) for x in info["locators"]]
+        time.sleep(0.02)
+    raise RuntimeError("the Zenoh admin space did not report any listening locator")
+
+
+@dataclass
+class Counters:
+    """What a service did, answered by its status query."""
+
+    published: Counter[str] = field(default_factory=Counter)
+    received: Counter[str] = field(default_factory=Counter)
+    rejected: Counter[str] = field(default_factory=Counter)
+    reject_reasons: Counter[str] = field(default_factory=Counter)
+    deadline_misses: int = 0
+    last_reject: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def snapshot(self, name: str) -> dict[str, Any]:
+        return {
+            "name": name,
+            "pid": os.getpid(),
+            "published": sum(self.published.values()),
+            "received": sum(self.received.values()),
+            "rejected": sum(self.rejected.values()),
+            "published_by_topic": dict(self.published),
+            "received_by_topic": dict(self.received),
+            "rejected_by_topic": dict(self.rejected),
+            "reject_reasons": dict(self.reject_reasons.most_common(20)),
+            "last_reject": self.last_reject,
+            "deadline_misses": self.deadline_misses,
+            **self.extra,
+        }
+
+
+Inbox = queue.SimpleQueue[tuple[str, bytes]]
+
+
+class TopicPublisher:
+    """Publishes one topic's messages, numbering them and counting them."""
+
+    def __init__(self, bus: Bus, topic: Topic) -> None:
+        self._bus = bus
+        self.topic = topic
+        self.key = topic.key(bus.cfg.prefix, bus.cfg.vehicle)
+        self._pub = bus.session.declare_publisher(
+            self.key, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._seq = 0
+        self.put_count = 0
+
+    def publish(self, msg: Message) -> Message:
+        """Stamp ``msg`` with the next sequence number and send it (through any impairment)."""
+        self._seq += 1
+        stamped = msg.replace(seq=self._seq)
+        self._bus.send(self, stamped.encode(), stamped.t_s)
+        return stamped
+
+    def put_raw(self, payload: bytes) -> None:
+        """Send bytes as they are (used by the fault layer and by tests)."""
+        self._pub.put(payload)
+        self.put_count += 1
+        self._bus.counters.published[self.topic.name] += 1
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Bus:
+    """One service's connection to the network (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : BusConfig
+        Endpoints, mode and key prefix.
+    name : str
+        The service name (used for the liveliness token, status key and logs).
+    """
+
+    def __init__(self, cfg: BusConfig, name: str) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.counters = Counters()
+        self.inbox: Inbox = queue.SimpleQueue()
+        self.session = zenoh.open(zenoh_config(cfg))
+        self._publishers: dict[str, TopicPublisher] = {}
+        self._raw_publishers: dict[str, zenoh.Publisher] = {}
+        self._subs: list[zenoh.Subscriber] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._queryables: list[zenoh.Queryable] = []
+        self.status_extra: Callable[[], dict[str, Any]] | None = None
+        self.impair: Callable[[TopicPublisher, bytes, float], None] | None = None
+        self.flush: Callable[[float], None] | None = None
+
+    # -- keys ---------------------------------------------------------------------------------
+    def key(self, suffix: str) -> str:
+        return f"{self.cfg.prefix}/{self.cfg.vehicle}/{suffix}"
+
+    # -- publishing ---------------------------------------------------------------------------
+    def publisher(self, topic: Topic) -> TopicPublisher:
+        """The (single) publisher of ``topic`` in this session."""
+        pub = self._publishers.get(topic.name)
+        if pub is None:
+            pub = self._publishers[topic.name] = TopicPublisher(self, topic)
+        return pub
+
+    def send(self, pub: TopicPublisher, payload: bytes, t_s: float) -> None:
+        """Hand ``payload`` to the impairment layer, or straight to Zenoh without one."""
+        if self.impair is None:
+            pub.put_raw(payload)
+        else:
+            self.impair(pub, payload, t_s)
+
+    def put_key(self, key: str, payload: bytes) -> None:
+        """Publish on an arbitrary key (control messages such as clock dones)."""
+        pub = self._raw_publishers.get(key)
+        if pub is None:
+            pub = self._raw_publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        pub.put(payload)
+
+    # -- receiving ----------------------------------------------------------------------------
+    def subscribe(self, key: str, tag: str, inbox: Inbox | None = None) -> None:
+        """Deliver every sample on ``key`` into ``inbox`` (default: this bus's) as (tag, bytes).
+
+        The callback only copies the payload into the queue, so Zenoh's thread never waits
+        on the service.
+        """
+        target = self.inbox if inbox is None else inbox
+        put = target.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((tag, sample.payload.to_bytes()))
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    # -- presence and status ------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare the liveliness token and the status queryable of this service."""
+        self._token = self.session.liveliness().declare_token(
+            alive_key(self.cfg.prefix, self.cfg.vehicle, self.name)
+        )
+        self._queryables.append(
+            self.session.declare_queryable(
+                status_key(self.cfg.prefix, self.cfg.vehicle, self.name), self._answer_status
+            )
+        )
+
+    def status(self) -> dict[str, Any]:
+        snap = self.counters.snapshot(self.name)
+        if self.status_extra is not None:
+            snap.update(self.status_extra())
+        return snap
+
+    def _answer_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode())
+
+    def serve(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on ``key`` with ``handler`` (runs on a Zenoh thread: keep it short)."""
+        self._queryables.append(self.session.declare_queryable(key, handler))
+
+    # -- rejects ------------------------------------------------------------------------------
+    def reject(self, topic: str, reason: str) -> None:
+        """Count and log (rate-limited) a message that could not be used."""
+        c = self.counters
+        c.rejected[topic] += 1
+        c.reject_reasons[reason.split(":")[0][:80]] += 1
+        c.last_reject = f"{topic}: {reason}"
+        n = sum(c.rejected.values())
+        if n <= 10 or n % 100 == 0:
+            log.warning("%s rejected a message on %s (%d so far): %s", self.name, topic, n, reason)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session."""
+        if self._token is not None:
+            self._token.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        for p in self._publishers.values():
+            p.undeclare()
+        for rp in self._raw_publishers.values():
+            rp.undeclare()
+        self.session.close()
+
+
+def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[dict[str, Any]]:
+    """Ask ``key`` and return every JSON reply (errors and non-JSON replies are skipped)."""
+    out = []
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            value = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+        if isinstance(value, dict):
+            out.append(value)
+    return out

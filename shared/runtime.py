@@ -1,0 +1,415 @@
+"""Run one service under the lockstep or the realtime clock, with the same service code.
+
+A service is a :class:`Service` subclass: it names the topics it reads and writes, stores what
+it receives in :meth:`Service.on_message`, and produces its outputs in :meth:`Service.step`.
+:class:`Runner` owns the bus and the single main thread that decodes, validates and dispatches.
+
+Lockstep (the harness is the clock, ``docs/architecture.md``): for tick ``k`` at ``t_k`` a
+service steps once it has the tick and the ``done(k)`` of every service in ``SAME_TICK`` and
+the ``done(k-1)`` of every service in ``PREV_TICK``; then it publishes its outputs, releases
+any messages the fault layer holds until ``t_k``, and publishes its own ``done(k)``. The harness
+issues ``k+1`` when every service is done with ``k``. Waiting explicitly for the producers'
+``done`` (which leaves the producer after its data, on the same link) makes each step see the
+same inputs on every run, whatever the thread timing.
+
+Realtime: ``t`` is the wall clock since the run's epoch (``time.monotonic`` is system-wide).
+A service steps when its ``REALTIME_TRIGGER`` topic delivers a message, or every
+``REALTIME_PERIOD_S`` when it has no trigger (the acquisition device's buffers are the
+heartbeat; the plant integrates on its own 5 ms timer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Generic, Literal, TypeVar
+
+import numpy as np
+
+from shared.bus import Bus, BusConfig, TopicPublisher
+from shared.config import ConfigError, from_mapping, load_yaml, require
+from shared.protocol import (
+    TOPICS,
+    ClockTick,
+    DecodeError,
+    Done,
+    Message,
+    decode,
+    done_key,
+)
+
+log = logging.getLogger(__name__)
+
+C = TypeVar("C")
+_TICK_TAG = "\x00tick"
+_DONE_TAG = "\x00done:"
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How a service is clocked.
+
+    ``epoch_monotonic`` is the ``time.monotonic()`` value of simulated t = 0 in realtime.
+    ``seed`` seeds the service's random generator (each service derives its own stream).
+    """
+
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    dt_s: float = 0.05
+    epoch_monotonic: float = 0.0
+    seed: int = 0
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+    def __post_init__(self) -> None:
+        require(0 < self.dt_s <= 1.0, "dt_s", "must be in (0, 1] s")
+        require(self.seed >= 0, "seed", "must be non-negative")
+
+
+class Service(Generic[C]):
+    """Base class of the six services: declare topics and dependencies, implement the hooks."""
+
+    NAME: ClassVar[str] = ""
+    INPUTS: ClassVar[tuple[str, ...]] = ()
+    OUTPUTS: ClassVar[tuple[str, ...]] = ()
+    SAME_TICK: ClassVar[tuple[str, ...]] = ()
+    PREV_TICK: ClassVar[tuple[str, ...]] = ()
+    REALTIME_TRIGGER: ClassVar[str | None] = None
+    REALTIME_PERIOD_S: ClassVar[float] = 0.05
+    CONFIG: ClassVar[type]
+
+    def __init__(self, cfg: C, runtime: RuntimeConfig, out: Outputs) -> None:
+        self.cfg = cfg
+        self.runtime = runtime
+        self.out = out
+
+    def on_message(self, topic: str, msg: Message) -> None:
+        """Store an input (called on the main thread, in arrival order)."""
+
+    def step(self, t_s: float, k: int) -> None:
+        """Produce this step's outputs with ``self.out.publish``."""
+
+    def status(self) -> dict[str, Any]:
+        """Service-specific counters added to the status answer."""
+        return {}
+
+
+class Outputs:
+    """The publishers of a service, by topic name; only declared outputs can be published."""
+
+    def __init__(self, bus: Bus, names: Sequence[str]) -> None:
+        self._pubs: dict[str, TopicPublisher] = {n: bus.publisher(TOPICS[n]) for n in names}
+
+    def put_counts(self) -> tuple[list[int], list[int]]:
+        """Topic ids and cumulative wire counts of every output (for :class:`Done`)."""
+        pubs = list(self._pubs.values())
+        return [p.topic.id for p in pubs], [p.put_count for p in pubs]
+
+    def publish(self, topic: str, msg: Message) -> Message:
+        try:
+            pub = self._pubs[topic]
+        except KeyError:
+            raise KeyError(f"topic {topic!r} is not a declared output") from None
+        return pub.publish(msg)
+
+
+class Runner:
+    """Main loop of one service process (see the module docstring)."""
+
+    def __init__(
+        self,
+        service_cls: type[Service[Any]],
+        cfg: Any,
+        bus_cfg: BusConfig,
+        runtime: RuntimeConfig,
+        bus_setup: Callable[[Bus], None] | None = None,
+    ) -> None:
+        self.cls = service_cls
+        self.runtime = runtime
+        self.bus = Bus(bus_cfg, service_cls.NAME)
+        if bus_setup is not None:
+            bus_setup(self.bus)
+        self.out = Outputs(self.bus, service_cls.OUTPUTS)
+        self.service = service_cls(cfg, runtime, self.out)
+        self.stop = threading.Event()
+        self._done: dict[str, Done | None] = {
+            s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
+        }
+        self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
+        self._tick: ClockTick | None = None
+        self._stepped = -1
+        self._expect: dict[str, type[Message]] = {}
+        prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
+        for name in service_cls.INPUTS:
+            topic = TOPICS[name]
+            self._expect[name] = topic.message
+            self.bus.subscribe(topic.key(prefix, vehicle), name)
+        self.epoch: float | None = runtime.epoch_monotonic or None
+        self.bus.subscribe(TOPICS["tick"].key(prefix, vehicle), _TICK_TAG)
+        if runtime.clock == "lockstep":
+            for s in self._done:
+                self.bus.subscribe(done_key(prefix, vehicle, s), _DONE_TAG + s)
+        self._done_key = done_key(prefix, vehicle, service_cls.NAME)
+        self.bus.status_extra = self._status
+
+    def _status(self) -> dict[str, Any]:
+        return {"tick": self._stepped, "clock": self.runtime.clock, **self.service.status()}
+
+    # -- dispatch -----------------------------------------------------------------------------
+    def _handle(self, tag: str, payload: bytes) -> None:
+        if tag == _TICK_TAG:
+            try:
+                tick = decode(payload, ClockTick)
+            except DecodeError as exc:
+                self.bus.reject("tick", str(exc))
+                return
+            self.bus.counters.received["tick"] += 1
+            if self.runtime.clock == "realtime":
+                if self.epoch is None:  # the launcher's first time beacon is t = tick.t_s
+                    self.epoch = time.monotonic() - tick.t_s
+                return
+            if self._tick is None or tick.tick > self._tick.tick:
+                self._tick = tick
+            return
+        if tag.startswith(_DONE_TAG):
+            who = tag[len(_DONE_TAG) :]
+            try:
+                done = decode(payload, Done)
+            except DecodeError as exc:
+                self.bus.reject(f"done/{who}", str(exc))
+                return
+            prev = self._done[who]
+            if prev is None or done.tick > prev.tick:
+                self._done[who] = done
+            return
+        self._taken[TOPICS[tag].id] += 1
+        try:
+            msg = decode(payload, self._expect[tag])
+        except DecodeError as exc:
+            self.bus.reject(tag, str(exc))
+            return
+        self.bus.counters.received[tag] += 1
+        try:
+            self.service.on_message(tag, msg)
+        except Exception as exc:  # a bad-but-decodable message must not kill the service
+            log.exception("%s: handler failed on %s", self.cls.NAME, tag)
+            self.bus.reject(tag, f"handler error: {type(exc).__name__}: {exc}")
+            return
+        if self.runtime.clock == "realtime" and tag == self.cls.REALTIME_TRIGGER:
+            if self.epoch is not None:
+                self._step(self._now(), -1)
+
+    def _ready(self) -> bool:
+        tick = self._tick
+        if tick is None or tick.tick <= self._stepped:
+            return False
+        k = tick.tick
+        for names, need in ((self.cls.SAME_TICK, k), (self.cls.PREV_TICK, k - 1)):
+            for s in names:
+                if need < 0:
+                    continue
+                done = self._done[s]
+                if done is None or done.tick < need:
+                    return False
+                for tid, count in done.counts().items():
+                    if self._taken.get(tid, count) < count:
+                        return False  # its data is still on the way
+        return True
+
+    def _step(self, t_s: float, k: int) -> None:
+        try:
+            self.service.step(t_s, k)
+        except Exception:
+            log.exception("%s: step failed at t=%.3f s", self.cls.NAME, t_s)
+            self.bus.counters.extra["step_errors"] = (
+                self.bus.counters.extra.get("step_errors", 0) + 1
+            )
+
+    def _lockstep_advance(self) -> None:
+        while self._ready():
+            assert self._tick is not None
+            k, t_s = self._tick.tick, self._tick.t_s
+            self._step(t_s, k)
+            self._stepped = k
+            if self.bus.flush is not None:
+                self.bus.flush(t_s)
+            ids, counts = self.out.put_counts()
+            done = Done(
+                seq=k,
+                t_s=t_s,
+                tick=k,
+                n_topics=len(ids),
+                topic_ids=np.array(ids, np.uint32),
+                put_counts=np.array(counts, np.uint32),
+            )
+            self.bus.put_key(self._done_key, done.encode())
+
+    def _now(self) -> float:
+        return time.monotonic() - (self.epoch or 0.0)
+
+    # -- loop ---------------------------------------------------------------------------------
+    def run(self) -> None:
+        """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller)."""
+        self.bus.announce()
+        log.info("%s up (%s clock)", self.cls.NAME, self.runtime.clock)
+        get = self.bus.inbox.get
+        lockstep = self.runtime.clock == "lockstep"
+        timer = not lockstep and self.cls.REALTIME_TRIGGER is None
+        period = self.cls.REALTIME_PERIOD_S
+        next_due = 0.0
+        k_rt = 0
+        while not self.stop.is_set():
+            timeout = 0.2
+            if timer and self.epoch is not None:
+                now = self._now()
+                if now >= next_due:
+                    self._step(max(now, 0.0), k_rt)
+                    if self.bus.flush is not None:
+                        self.bus.flush(now)
+                    k_rt += 1
+                    next_due = max(next_due + period, 0.0)
+                    if next_due < now - period:  # fell behind: count it, do not burst
+                        self.bus.counters.deadline_misses += 1
+                        next_due = now + period
+                timeout = min(timeout, max(next_due - self._now(), 0.0))
+            try:
+                tag, payload = get(timeout=timeout)
+            except queue.Empty:
+                continue
+            self._handle(tag, payload)
+            if lockstep:
+                self._lockstep_advance()
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog=f"python -m services.{name}",
+        description=(
+            f"The {name} service of the AUV HIL emulator. Normally started by `hil run`; "
+            "run it by hand to replace one piece of a running emulation."
+        ),
+    )
+    p.add_argument(
+        "--config",
+        help="YAML/JSON file with sections 'service', 'bus' and 'runtime' (all optional)",
+    )
+    p.add_argument("--connect", action="append", default=[], help="Zenoh locator to connect to")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh locator to listen on")
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh session mode")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode")
+    p.add_argument("--seed", type=int, help="random seed")
+    return p.parse_args(argv)
+
+
+def _die_with_parent() -> None:
+    """When started by the launcher, ask the kernel to SIGTERM us if the launcher dies."""
+    parent = os.environ.get("HIL_PARENT_PID")
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the launcher died before prctl took effect
+        sys.exit(1)
+
+
+def service_main(
+    service_cls: type[Service[Any]],
+    argv: Sequence[str] | None = None,
+    bus_setup: Callable[[Bus], None] | None = None,
+) -> int:
+    """Entry point of ``python -m services.<name>``: load config, run until SIGTERM/SIGINT."""
+    args = _parse_args(service_cls.NAME, argv)
+    try:
+        data: dict[str, Any] = {}
+        where = "<defaults>"
+        if args.config:
+            where = args.config
+            data = dict(load_yaml(args.config))
+        unknown = set(data) - {"service", "bus", "runtime", "faults"}
+        if unknown:
+            raise ConfigError(where, ", ".join(sorted(unknown)), "unknown section")
+        bus_data = dict(data.get("bus") or {})
+        if args.connect:
+            bus_data["connect"] = args.connect
+        if args.listen:
+            bus_data["listen"] = args.listen
+        if args.mode:
+            bus_data["mode"] = args.mode
+        rt_data = dict(data.get("runtime") or {})
+        if args.clock:
+            rt_data["clock"] = args.clock
+        if args.seed is not None:
+            rt_data["seed"] = args.seed
+        bus_cfg = from_mapping(BusConfig, bus_data, where, "bus")
+        runtime = from_mapping(RuntimeConfig, rt_data, where, "runtime")
+        cfg = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
+        faults = data.get("faults")
+    except ConfigError as exc:
+        print(f"{service_cls.NAME}: configuration error: {exc}", file=sys.stderr)
+        return 2
+    _die_with_parent()
+    logging.basicConfig(
+        level=runtime.log_level,
+        format=f"%(asctime)s {service_cls.NAME} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    # Block the stop signals before Zenoh starts its threads, then wait for them with a
+    # polling loop: a bare Event().wait() in a handler sometimes never returned (ZENOH_NOTES).
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+
+    def setup(bus: Bus) -> None:
+        if faults:
+            from shared.faults import install_faults
+
+            install_faults(bus, faults, runtime)
+        if bus_setup is not None:
+            bus_setup(bus)
+
+    try:
+        runner = Runner(service_cls, cfg, bus_cfg, runtime, setup)
+    except Exception as exc:
+        print(f"{service_cls.NAME}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+    def wait_signal() -> None:
+        signal.sigwait({signal.SIGTERM, signal.SIGINT})
+        runner.stop.set()
+
+    threading.Thread(target=wait_signal, daemon=True, name="signals").start()
+    try:
+        runner.run()
+    finally:
+        runner.close()
+    log.info("%s stopped", service_cls.NAME)
+    return 0
+
+
+def write_service_config(
+    path: Path, service: Any, bus: BusConfig, runtime: RuntimeConfig, faults: Any = None
+) -> None:
+    """Write the config file a service process reads (used by the launcher)."""
+    from shared.config import to_mapping
+
+    data: dict[str, Any] = {
+        "service": to_mapping(service),
+        "bus": to_mapping(bus),
+        "runtime": to_mapping(runtime),
+    }
+    if faults:
+        data["faults"] = faults
+    path.write_text(json.dumps(data, indent=1), encoding="utf-8")
