@@ -147,6 +147,7 @@ class Runner:
         self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
         self._tick: ClockTick | None = None
         self._stepped = -1
+        self._cpu0 = time.process_time()
         self._expect: dict[str, type[Message]] = {}
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
         for name in service_cls.INPUTS:
@@ -162,7 +163,12 @@ class Runner:
         self.bus.status_extra = self._status
 
     def _status(self) -> dict[str, Any]:
-        return {"tick": self._stepped, "clock": self.runtime.clock, **self.service.status()}
+        return {
+            "tick": self._stepped,
+            "clock": self.runtime.clock,
+            "cpu_s": time.process_time() - self._cpu0,
+            **self.service.status(),
+        }
 
     # -- dispatch -----------------------------------------------------------------------------
     def _handle(self, tag: str, payload: bytes) -> None:
@@ -259,6 +265,7 @@ class Runner:
     # -- loop ---------------------------------------------------------------------------------
     def run(self) -> None:
         """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller)."""
+        self._cpu0 = time.process_time()
         self.bus.announce()
         log.info("%s up (%s clock)", self.cls.NAME, self.runtime.clock)
         get = self.bus.inbox.get
@@ -363,6 +370,9 @@ def service_main(
         print(f"{service_cls.NAME}: configuration error: {exc}", file=sys.stderr)
         return 2
     _die_with_parent()
+    # Zenoh's receive thread needs the GIL to hand us a sample; with the default 5 ms switch
+    # interval a busy main thread delays every delivery by up to that much (ZENOH_NOTES.md).
+    sys.setswitchinterval(0.0005)
     logging.basicConfig(
         level=runtime.log_level,
         format=f"%(asctime)s {service_cls.NAME} %(levelname)s %(message)s",

@@ -1,0 +1,75 @@
+"""Shared fixtures: multi-process runs in a temporary folder, always cleaned up."""
+
+from __future__ import annotations
+
+import os
+import signal
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from hil.scenario import Scenario, load_scenario
+
+
+def _descendants() -> set[int]:
+    """PIDs of every live process whose parent chain leads to this test process."""
+    me = os.getpid()
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="utf-8") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] == "Z":
+            continue
+        children.setdefault(int(fields[1]), []).append(int(entry))
+    out: set[int] = set()
+    stack = [me]
+    while stack:
+        for c in children.get(stack.pop(), []):
+            if c not in out:
+                out.add(c)
+                stack.append(c)
+    return out
+
+
+def service_pids() -> set[int]:
+    """PIDs of live `python -m services.*` processes started from this test session."""
+    pids = set()
+    for pid in _descendants():
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().split(b"\0")
+        except OSError:
+            continue
+        if b"-m" in cmd and any(c.startswith(b"services.") for c in cmd):
+            pids.add(pid)
+    return pids
+
+
+@pytest.fixture
+def no_orphans() -> Iterator[None]:
+    """Fail the test if it leaves a service process alive (and kill any it left)."""
+    yield
+    left = service_pids()
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not left, f"service processes left alive: {sorted(left)}"
+
+
+def scenario(name: str = "nominal", **changes: object) -> Scenario:
+    """A built-in scenario with top-level fields replaced."""
+    return replace(load_scenario(name), **changes)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def out_dir(tmp_path: Path) -> Path:
+    return tmp_path / "run"
