@@ -60,14 +60,17 @@ _DONE_TAG = "\x00done:"
 class RuntimeConfig:
     """How a service is clocked.
 
-    ``epoch_monotonic`` is the ``time.monotonic()`` value of simulated t = 0 in realtime.
-    ``seed`` seeds the service's random generator (each service derives its own stream).
+    ``epoch_monotonic`` is the ``time.monotonic()`` value of t = 0 in realtime; 0 means "take it
+    from the harness's first tick" (``start: first_tick``) or "now" (``start: immediately``,
+    for services run without the harness, e.g. in containers). ``seed`` seeds the service's
+    random generator (each service derives its own stream from it).
     """
 
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dt_s: float = 0.05
     epoch_monotonic: float = 0.0
     seed: int = 0
+    start: Literal["first_tick", "immediately"] = "first_tick"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     def __post_init__(self) -> None:
@@ -155,6 +158,8 @@ class Runner:
             self._expect[name] = topic.message
             self.bus.subscribe(topic.key(prefix, vehicle), name)
         self.epoch: float | None = runtime.epoch_monotonic or None
+        if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
+            self.epoch = time.monotonic()
         self.bus.subscribe(TOPICS["tick"].key(prefix, vehicle), _TICK_TAG)
         if runtime.clock == "lockstep":
             for s in self._done:
@@ -305,18 +310,50 @@ def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
         prog=f"python -m services.{name}",
         description=(
             f"The {name} service of the AUV HIL emulator. Normally started by `hil run`; "
-            "run it by hand to replace one piece of a running emulation."
+            "run it by hand (or in a container) to replace one piece of an emulation. "
+            "Every option can also be given as an environment variable (in brackets); "
+            "options win over the environment, which wins over the config file."
         ),
     )
+    env = os.environ.get
     p.add_argument(
         "--config",
-        help="YAML/JSON file with sections 'service', 'bus' and 'runtime' (all optional)",
+        default=env("HIL_CONFIG"),
+        help="YAML/JSON file with sections 'service', 'bus', 'runtime', 'faults' (all optional)"
+        " [HIL_CONFIG]",
     )
-    p.add_argument("--connect", action="append", default=[], help="Zenoh locator to connect to")
-    p.add_argument("--listen", action="append", default=[], help="Zenoh locator to listen on")
-    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh session mode")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode")
-    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[e for e in (env("HIL_CONNECT") or "").split(",") if e],
+        help="Zenoh locator to connect to, e.g. tcp/127.0.0.1:7447 [HIL_CONNECT, comma-separated]",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[e for e in (env("HIL_LISTEN") or "").split(",") if e],
+        help="Zenoh locator to listen on [HIL_LISTEN]",
+    )
+    p.add_argument(
+        "--mode", choices=["peer", "client"], default=env("HIL_MODE"), help="Zenoh mode [HIL_MODE]"
+    )
+    p.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default=env("HIL_CLOCK"),
+        help="clock mode [HIL_CLOCK]",
+    )
+    p.add_argument(
+        "--start",
+        choices=["first_tick", "immediately"],
+        default=env("HIL_START"),
+        help="realtime: take t = 0 from the harness's first tick, or start at once [HIL_START]",
+    )
+    p.add_argument("--prefix", default=env("HIL_PREFIX"), help="key prefix [HIL_PREFIX]")
+    p.add_argument("--vehicle", default=env("HIL_VEHICLE"), help="vehicle id [HIL_VEHICLE]")
+    seed = env("HIL_SEED")
+    p.add_argument("--seed", type=int, default=int(seed) if seed else None,
+                   help="random seed [HIL_SEED]")
     return p.parse_args(argv)
 
 
@@ -357,11 +394,17 @@ def service_main(
             bus_data["listen"] = args.listen
         if args.mode:
             bus_data["mode"] = args.mode
+        if args.prefix:
+            bus_data["prefix"] = args.prefix
+        if args.vehicle:
+            bus_data["vehicle"] = args.vehicle
         rt_data = dict(data.get("runtime") or {})
         if args.clock:
             rt_data["clock"] = args.clock
         if args.seed is not None:
             rt_data["seed"] = args.seed
+        if args.start:
+            rt_data["start"] = args.start
         bus_cfg = from_mapping(BusConfig, bus_data, where, "bus")
         runtime = from_mapping(RuntimeConfig, rt_data, where, "runtime")
         cfg = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
