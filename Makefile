@@ -1,0 +1,28 @@
+# Set-up and the two main jobs. Everything installs into .venv from pyproject.toml.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: run test lint bench clean
+
+$(BIN)/hil: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $@
+
+run: $(BIN)/hil  ## the default emulation: nominal scenario, PD, lockstep, embedded Zenoh router
+	$(BIN)/hil run nominal --out runs/nominal
+
+test: $(BIN)/hil  ## the whole test suite (unit and multi-process)
+	$(BIN)/python -m pytest
+
+lint: $(BIN)/hil
+	$(BIN)/ruff check shared services hil tests examples scripts
+	$(BIN)/mypy
+
+bench: $(BIN)/hil
+	$(BIN)/hil bench
+
+clean:
+	rm -rf $(VENV) runs
