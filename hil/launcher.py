@@ -83,6 +83,10 @@ class RunOptions:
     python: str = sys.executable
     service_env: dict[str, str] = field(default_factory=dict)
     on_ready: Callable[[str], None] | None = None
+    # Where the embedded router listens (a lab network adds e.g. "tcp/0.0.0.0:7447").
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    # Called after the services' status is collected, before anything is stopped.
+    before_stop: Callable[[], None] | None = None
 
 
 @dataclass
@@ -122,6 +126,7 @@ class Launcher:
         self.dones: dict[str, Done | None] = {s: None for s in SERVICES}
         self.stopping = False
         self._alive_sub: Any = None
+        self.locator = ""
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -158,12 +163,13 @@ class Launcher:
             prefix=self.opts.prefix,
             vehicle=self.opts.vehicle,
             mode="router",
-            listen=("tcp/127.0.0.1:0",),
+            listen=self.opts.listen,
         )
         self.bus = Bus(cfg, "harness")
-        locs = [loc for loc in session_locators(self.bus.session) if "127.0.0.1" in loc]
+        all_locs = session_locators(self.bus.session)
+        locs = [loc for loc in all_locs if "127.0.0.1" in loc] or all_locs
         if not locs:
-            raise RunError("the embedded Zenoh router is not listening on 127.0.0.1")
+            raise RunError("the embedded Zenoh router is not listening on any locator")
         locator = locs[0]
         self._alive_sub = self.bus.session.liveliness().declare_subscriber(
             alive_key(self.opts.prefix, self.opts.vehicle, "*"), self._on_alive, history=True
@@ -211,12 +217,15 @@ class Launcher:
             logf.close()
 
     def _wait_alive(self) -> None:
+        """Wait for every liveliness token; name what is still missing every 3 s.
+
+        Spawned services get ``startup_timeout_s``; external pieces ``wait_external_s``
+        (None: wait until Ctrl-C, as a bring-up session may take a while).
+        """
         need = set(SERVICES)
+        external = set(self.opts.external)
         t_start = time.monotonic()
         t_report = t_start
-        limit = self.opts.startup_timeout_s
-        if self.opts.external and self.opts.wait_external_s is not None:
-            limit = self.opts.wait_external_s
         while True:
             with self.alive_lock:
                 missing = sorted(need - self.alive)
@@ -227,19 +236,32 @@ class Launcher:
                 name = dead[0].split(" ")[0]
                 raise RunError(f"service {dead[0]} died while starting:\n{self._log_tail(name)}")
             now = time.monotonic()
-            external_missing = [m for m in missing if m in self.opts.external]
-            if now - t_report >= 3.0 and external_missing:
-                self._progress(
-                    "waiting for external "
-                    + ", ".join(external_missing)
-                    + f" to announce itself on {alive_key(self.opts.prefix, self.opts.vehicle, '<name>')}"
-                    f" ({now - t_start:.0f} s)"
-                )
+            waited = now - t_start
+            ext_missing = [m for m in missing if m in external]
+            own_missing = [m for m in missing if m not in external]
+            keys = ", ".join(alive_key(self.opts.prefix, self.opts.vehicle, m) for m in ext_missing)
+            if now - t_report >= 3.0:
+                parts = []
+                if ext_missing:
+                    parts.append(
+                        f"external {', '.join(ext_missing)} (no liveliness token on {keys}; "
+                        f"connect it to {self.locator})"
+                    )
+                if own_missing:
+                    parts.append(", ".join(own_missing) + " to start")
+                self._progress(f"still waiting for {' and '.join(parts)} ({waited:.0f} s)")
                 t_report = now
-            waits_forever = bool(external_missing) and self.opts.wait_external_s is None
-            if not waits_forever and now - t_start > limit:
-                what = ", ".join(missing)
-                raise RunError(f"gave up after {limit:.0f} s waiting for {what} to announce itself")
+            if own_missing and waited > self.opts.startup_timeout_s:
+                raise RunError(
+                    f"gave up after {self.opts.startup_timeout_s:g} s waiting for "
+                    f"{', '.join(own_missing)} to announce itself"
+                )
+            limit = self.opts.wait_external_s
+            if ext_missing and limit is not None and waited > limit:
+                raise RunError(
+                    f"gave up after {limit:g} s (--wait) waiting for external "
+                    f"{', '.join(ext_missing)}: nothing announced itself on {keys}"
+                )
             time.sleep(0.02)
 
     # -- clocks -------------------------------------------------------------------------------
@@ -383,6 +405,18 @@ class Launcher:
         t_wall0 = time.monotonic()
         try:
             locator = self._open_router()
+            self.locator = locator
+            # For devices and tools that join the run (hil monitor/check/record, a DAQ).
+            dump_json(
+                self.opts.out_dir / "run.json",
+                {
+                    "locator": locator,
+                    "prefix": self.opts.prefix,
+                    "vehicle": self.opts.vehicle,
+                    "clock": self.sc.clock,
+                    "external": list(self.opts.external),
+                },
+            )
             self._spawn(locator, 0.0)
             self._progress(
                 f"started {len(self.procs)} services ({self.sc.clock} clock) on {locator}"
@@ -412,6 +446,8 @@ class Launcher:
                 while time.monotonic() < end:
                     self._drain(0.02)
             statuses = self._collect_status()
+            if self.opts.before_stop is not None:
+                self.opts.before_stop()
             while self._drain(0.0) is not None:
                 pass
             pids = {n: p.pid for n, p in self.procs.items()}
