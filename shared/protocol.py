@@ -289,7 +289,10 @@ class SampleType(enum.IntEnum):
     FLOAT32 = 2
 
 
-_SAMPLE_DTYPE = {SampleType.INT16: np.dtype("<i2"), SampleType.FLOAT32: np.dtype("<f4")}
+_SAMPLE_DTYPE: dict[SampleType, np.dtype[Any]] = {
+    SampleType.INT16: np.dtype("<i2"),
+    SampleType.FLOAT32: np.dtype("<f4"),
+}
 FLAG_CLIPPED = 0x01
 
 
@@ -603,17 +606,17 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         offset += size
     if cls is AcqBuffer:
         try:
-            dt = _SAMPLE_DTYPE[SampleType(kwargs["sample_type"])]
+            sdt = _SAMPLE_DTYPE[SampleType(kwargs["sample_type"])]
         except ValueError:
             raise DecodeError(f"unknown sample_type {kwargs['sample_type']}") from None
         shape = (kwargs["n_channels"], kwargs["n_samples"])
-        size = shape[0] * shape[1] * dt.itemsize
+        size = shape[0] * shape[1] * sdt.itemsize
         if n - offset != size:
             raise DecodeError(
-                f"AcqBuffer of {shape[0]}x{shape[1]} {dt.name} needs {size} sample bytes, "
+                f"AcqBuffer of {shape[0]}x{shape[1]} {sdt.name} needs {size} sample bytes, "
                 f"got {n - offset}"
             )
-        kwargs["samples"] = np.frombuffer(buf, dtype=dt, offset=offset).reshape(shape)
+        kwargs["samples"] = np.frombuffer(buf, dtype=sdt, offset=offset).reshape(shape)
         offset = n
     elif cls is DataChunk:
         if n - offset != kwargs["n_bytes"]:

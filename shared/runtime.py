@@ -407,7 +407,7 @@ def service_main(
             rt_data["start"] = args.start
         bus_cfg = from_mapping(BusConfig, bus_data, where, "bus")
         runtime = from_mapping(RuntimeConfig, rt_data, where, "runtime")
-        cfg = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
+        cfg: Any = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
         faults = data.get("faults")
     except ConfigError as exc:
         print(f"{service_cls.NAME}: configuration error: {exc}", file=sys.stderr)

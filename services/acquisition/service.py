@@ -18,7 +18,7 @@ from shared.protocol import (
     ShipState,
 )
 from shared.protocol import BeaconParams as BeaconMsg
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 
 _HISTORY_S = 0.5
 
@@ -39,7 +39,7 @@ class AcquisitionService(Service[AcquisitionConfig]):
     SAME_TICK = ("ship", "plant")
     CONFIG: ClassVar[type] = AcquisitionConfig
 
-    def __init__(self, cfg: AcquisitionConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: AcquisitionConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.ship_rows: deque[np.ndarray] = deque()
         self.auv_rows: deque[np.ndarray] = deque()

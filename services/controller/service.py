@@ -16,7 +16,7 @@ from services.controller.pd import PDGains, pd_control, tau_clip
 from shared.config import require
 from shared.geometry import rotation_2d, wrap_angle
 from shared.protocol import ControlMode, Fix, Message, NavSensors, ShipTelemetry, ThrustCommand
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 from shared.vehicle import VehicleParams
 
 
@@ -57,7 +57,7 @@ class ControllerService(Service[ControllerConfig]):
     REALTIME_TRIGGER = "fix"
     CONFIG: ClassVar[type] = ControllerConfig
 
-    def __init__(self, cfg: ControllerConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: ControllerConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.fix: Fix | None = None
         self.new_fix = False

@@ -8,11 +8,11 @@ from typing import ClassVar
 import numpy as np
 
 from services.localizer.core import LocalizerConfig, localize, window_mid_time_s
-from services.localizer.kalman import KalmanConfig, RelativeKalman
+from services.localizer.kalman import KalmanConfig, KalmanResult, KalmanState, RelativeKalman
 from shared.config import require
 from shared.geometry import rotation_2d
 from shared.protocol import AcqBuffer, Fix, FixReasonCode, Message, NavSensors
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class LocalizerService(Service[LocalizerServiceConfig]):
     REALTIME_TRIGGER = "buffer"
     CONFIG: ClassVar[type] = LocalizerServiceConfig
 
-    def __init__(self, cfg: LocalizerServiceConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: LocalizerServiceConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.pending: list[AcqBuffer] = []
         self.nav: NavSensors | None = None
@@ -78,6 +78,7 @@ class LocalizerService(Service[LocalizerServiceConfig]):
         smoothed = 0
         if self.kf is not None:
             rot = rotation_2d(nav.heading_rad)
+            res: KalmanResult | KalmanState | None
             if valid:
                 res = self.kf.update(t_mid, rot @ e_b, rot @ cov @ rot.T)
                 if not res.accepted:

@@ -9,7 +9,7 @@ from typing import ClassVar
 from services.modem.core import OpticalLinkConfig, link_budget
 from shared.config import require
 from shared.protocol import AuvState, DataChunk, LinkStatus, Message, ShipState
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class ModemService(Service[ModemConfig]):
     REALTIME_TRIGGER = "auv_truth"
     CONFIG: ClassVar[type] = ModemConfig
 
-    def __init__(self, cfg: ModemConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: ModemConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.ship: ShipState | None = None
         self.auv: AuvState | None = None

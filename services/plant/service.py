@@ -11,7 +11,7 @@ import numpy as np
 from shared.config import require
 from shared.geometry import wrap_angle
 from shared.protocol import AuvState, Message, NavSensors, ThrustCommand
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 from shared.vehicle import VehicleParams, rk4_step
 
 
@@ -95,7 +95,7 @@ class PlantService(Service[PlantConfig]):
     REALTIME_PERIOD_S = 0.005
     CONFIG: ClassVar[type] = PlantConfig
 
-    def __init__(self, cfg: PlantConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: PlantConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.params = cfg.true_params
         self.x = np.array(

@@ -11,7 +11,7 @@ import numpy as np
 from services.ship.core import BezierPath, BezierPathConfig
 from shared.config import require
 from shared.protocol import BeaconParams, ShipState, ShipTelemetry
-from shared.runtime import Service
+from shared.runtime import Outputs, RuntimeConfig, Service
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class ShipService(Service[ShipConfig]):
     OUTPUTS = ("ship_truth", "beacon", "telemetry")
     CONFIG: ClassVar[type] = ShipConfig
 
-    def __init__(self, cfg: ShipConfig, runtime, out) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg: ShipConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
         self.path = BezierPath(cfg.path)
         self.t_prev: float | None = None
