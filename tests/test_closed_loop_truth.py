@@ -106,3 +106,22 @@ def test_bezier_ship_is_followed() -> None:
     assert np.all(run.slant_m[i:] <= D_C_M)
     # The AUV really travelled with the ship (about 41 m), not sat near the start.
     assert math.hypot(run.x[-1, 0] - X0[0], run.x[-1, 1] - X0[1]) > 30.0
+
+
+def test_bezier_ship_metrics_report_t_a_and_t_b() -> None:
+    """The Section IV metrics on this loop, with the cone of the optical model itself."""
+    from hil.metrics import cone_arrival_time, established_time, time_in_cone_fraction
+    from services.modem.core import OpticalLinkConfig, solve_cone
+
+    cone = solve_cone(OpticalLinkConfig())
+    run = simulate(BezierPath(BezierPathConfig()), 100.0)
+    dx = run.ship[:, 0] - run.x[:, 0]
+    dy = run.ship[:, 1] - run.x[:, 1]
+    inside = cone.contains(dx, dy, np.full_like(dx, DEPTH_M))
+    t_a = cone_arrival_time(run.t_s, inside)
+    t_b = established_time(run.t_s, inside)
+    assert t_a is not None and t_b is not None
+    # Measured 4.99 s for both: once inside it never leaves.
+    assert 3.0 <= t_a <= 7.0
+    assert t_b == t_a
+    assert time_in_cone_fraction(run.t_s, inside) == pytest.approx(1.0 - t_a / 100.0, abs=0.01)
