@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from hil import models_cmd, run_cmd
+from hil import compare_cmd, models_cmd, run_cmd
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     run_cmd.add_parser(sub)
+    compare_cmd.add_parser(sub)
     models_cmd.add_parser(sub)
     return p
 

@@ -30,6 +30,16 @@ class ControllerConfig:
     a position that is no longer known keeps pushing the vehicle in a direction that is no
     longer right; braking keeps it near where the ship was last seen, so the beacon stays in
     range when fixes return.
+
+    ``mpc_feed_forward``: where the MPC takes the ship's velocity ``w`` (held over the horizon)
+    from. ``"telemetry"`` (default): the ship's speed and heading from its acoustic telemetry
+    packet, if not older than ``telemetry_max_age_s`` (else none). ``"smoother"``: the
+    localizer's Kalman relative velocity plus the AUV's own velocity; this closes a positive
+    feedback loop (the constant-velocity smoother lags the thrust-driven accelerations, so
+    ``w`` contains the AUV's own recent velocity change and the MPC chases it: in the
+    distributed loop the thrust cycles between its bounds at about 1 Hz and the smoother's gate
+    drops a quarter of the fixes), kept only for comparison. ``"none"``: a stationary ship over
+    the horizon (Section III-B), which leaves a steady lag behind a moving ship.
     """
 
     law: Literal["pd", "mpc"] = "pd"
@@ -40,11 +50,14 @@ class ControllerConfig:
     watchdog_s: float = 0.5
     safe_kv: tuple[float, float, float] = (60.0, 100.0, 20.0)
     use_smoothed_velocity: bool = True
+    mpc_feed_forward: Literal["telemetry", "smoother", "none"] = "telemetry"
+    telemetry_max_age_s: float = 3.0
 
     def __post_init__(self) -> None:
         require(all(t > 0 for t in self.tau_max), "tau_max", "must be positive")
         require(self.watchdog_s > 0, "watchdog_s", "must be > 0")
         require(all(k >= 0 for k in self.safe_kv), "safe_kv", "must be >= 0")
+        require(self.telemetry_max_age_s > 0, "telemetry_max_age_s", "must be > 0")
 
 
 class ControllerService(Service[ControllerConfig]):
@@ -63,6 +76,7 @@ class ControllerService(Service[ControllerConfig]):
         self.new_fix = False
         self.nav: NavSensors | None = None
         self.heading_ref_rad: float | None = None
+        self.ship_telemetry: ShipTelemetry | None = None
         self.last_valid_t_s: float | None = None
         self.safe = False
         self.mpc = AdaptiveMPC(cfg.mpc, cfg.nominal) if cfg.law == "mpc" else None
@@ -75,6 +89,7 @@ class ControllerService(Service[ControllerConfig]):
             self.nav = msg
         elif isinstance(msg, ShipTelemetry):
             self.heading_ref_rad = msg.heading_rad
+            self.ship_telemetry = msg
 
     def step(self, t_s: float, k: int) -> None:
         nav, fix = self.nav, self.fix
@@ -114,7 +129,17 @@ class ControllerService(Service[ControllerConfig]):
         if self.mpc is not None:
             eta_err_w = np.array([*(rot @ e_b), yaw_err])
             feed = None
-            if fix.smoothed and self.cfg.use_smoothed_velocity:
+            tel = self.ship_telemetry
+            if self.cfg.mpc_feed_forward == "telemetry":
+                if tel is not None and t_s - tel.t_sent_s <= self.cfg.telemetry_max_age_s:
+                    h = tel.heading_rad
+                    v_ship_w = tel.speed_mps * np.array([np.cos(h), np.sin(h)])
+                    feed = np.array([*(v_ship_w - rot @ nu[:2]), -nu[2]])
+            elif (
+                self.cfg.mpc_feed_forward == "smoother"
+                and fix.smoothed
+                and self.cfg.use_smoothed_velocity
+            ):
                 feed = np.array([*v_rel_w, -nu[2]])
             res = self.mpc.step(eta_err_w, nu, psi, feed)
             mode = ControlMode.MPC if res.ok else ControlMode.MPC_FALLBACK
