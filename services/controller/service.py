@@ -38,7 +38,7 @@ class ControllerConfig:
     feedback loop (the constant-velocity smoother lags the thrust-driven accelerations, so
     ``w`` contains the AUV's own recent velocity change and the MPC chases it: in the
     distributed loop the thrust cycles between its bounds at about 1 Hz and the smoother's gate
-    drops a quarter of the fixes), kept only for comparison. ``"none"``: a stationary ship over
+    drops 29 % of the fixes), kept only for comparison. ``"none"``: a stationary ship over
     the horizon (Section III-B), which leaves a steady lag behind a moving ship.
     """
 
