@@ -6,7 +6,15 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from hil import compare_cmd, models_cmd, run_cmd
+from hil import (
+    check_cmd,
+    compare_cmd,
+    models_cmd,
+    monitor_cmd,
+    record_cmd,
+    replay_cmd,
+    run_cmd,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,6 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     run_cmd.add_parser(sub)
     compare_cmd.add_parser(sub)
     models_cmd.add_parser(sub)
+    monitor_cmd.add_parser(sub)
+    check_cmd.add_parser(sub)
+    record_cmd.add_parser(sub)
+    replay_cmd.add_parser(sub)
     return p
 
 

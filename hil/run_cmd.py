@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import replace
@@ -10,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.launcher import RunError, RunOptions, RunRecord, dump_json, run_scenario
+from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario, load_scenario
 from shared.config import ConfigError, to_mapping
@@ -142,15 +144,22 @@ def execute(
     progress: bool = True,
     external: tuple[str, ...] = (),
     wait_s: float | None = None,
+    record: Path | None = None,
+    listen: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir."""
+    """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
+    with ``record``, every message of the run to that MCAP file (hil/record.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
-    rec = run_scenario(
-        sc,
-        RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s),
-    )
+    opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
+    if listen:
+        opts = replace(opts, listen=listen)
+    meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
+    with recording_run(record, opts, meta) as rec_opts:
+        rec = run_scenario(sc, rec_opts)
     doc, series = metrics_document(sc, rec)
+    for s in doc["services"]:  # an outside device may not answer the status query: zeros
+        s["external"] = s["name"] in external
     dump_json(out_dir / "metrics.json", doc)
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(
@@ -179,7 +188,35 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--external",
+        metavar="NAME[,NAME...]",
+        help="do not start these services: wait for outside devices to announce them "
+        "(liveliness token on PREFIX/VEHICLE/alive/NAME); the clock becomes realtime unless "
+        "--clock lockstep (see docs/bringup.md)",
+    )
+    p.add_argument(
+        "--wait", type=float, metavar="S", help="with --external: give up after S s (default: wait)"
+    )
+    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="LOCATOR",
+        help="where the run's router listens (default tcp/127.0.0.1:<free port>), e.g. "
+        "tcp/0.0.0.0:7447 for devices on a lab network",
+    )
     p.set_defaults(func=run)
+
+
+def parse_external(text: str | None) -> tuple[str, ...]:
+    """``acquisition,modem`` -> ("acquisition", "modem"); raises ValueError on unknown names."""
+    names = tuple(n.strip() for n in (text or "").split(",") if n.strip())
+    unknown = [n for n in names if n not in SERVICES]
+    if unknown:
+        raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(SERVICES)}")
+    return names
 
 
 def default_out(name: str, suffix: str = "") -> Path:
@@ -187,6 +224,13 @@ def default_out(name: str, suffix: str = "") -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        external = parse_external(args.external)
+    except ValueError as exc:
+        print(f"hil run: --external: {exc}", file=sys.stderr)
+        return 2
+    if external and args.clock is None:
+        args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
     try:
         sc = apply_cli(
             load_scenario(args.scenario), args.controller, args.clock, args.seed, args.duration
@@ -196,7 +240,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = args.out or default_out(sc.name)
     try:
-        doc = execute(sc, out, progress=not args.quiet)
+        doc = execute(
+            sc,
+            out,
+            progress=not args.quiet,
+            external=external,
+            wait_s=args.wait,
+            record=args.record,
+            listen=tuple(args.listen),
+        )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
@@ -205,4 +257,6 @@ def run(args: argparse.Namespace) -> int:
         return 130
     print(summary_table(doc))
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
+    if args.record:
+        print(f"  every message in {args.record}")
     return 0

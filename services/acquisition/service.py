@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 
 from services.acquisition.core import AcousticChannelConfig, BeaconParams, synthesize_buffer
+from services.acquisition.wav import WavSource, load_wav
+from shared.config import require
 from shared.protocol import (
     FLAG_CLIPPED,
     AcqBuffer,
@@ -25,9 +28,23 @@ _HISTORY_S = 0.5
 
 @dataclass(frozen=True)
 class AcquisitionConfig:
-    """The acoustic channel and DAQ settings (sample rate, block size, noise, ADC)."""
+    """The acoustic channel and DAQ settings (sample rate, block size, noise, ADC).
+
+    ``source``: ``synth`` synthesises the channel (eqs 1-4) from the truth tracks; ``wav``
+    plays the multichannel WAV file ``wav_path`` instead (one channel per hydrophone, any
+    sample rate, resampled to ``channel.fs_hz``; samples times ``wav_gain``; the file's first
+    sample is t = 0; ``wav_loop`` starts it again at its end). See ``services/acquisition/wav.py``.
+    """
 
     channel: AcousticChannelConfig = field(default_factory=AcousticChannelConfig)
+    source: Literal["synth", "wav"] = "synth"
+    wav_path: str = ""
+    wav_gain: float = 1.0
+    wav_loop: bool = False
+
+    def __post_init__(self) -> None:
+        require(self.source != "wav" or bool(self.wav_path), "wav_path", "needed with source wav")
+        require(math.isfinite(self.wav_gain) and self.wav_gain > 0, "wav_gain", "must be > 0")
 
 
 class AcquisitionService(Service[AcquisitionConfig]):
@@ -48,7 +65,12 @@ class AcquisitionService(Service[AcquisitionConfig]):
         self.rng = np.random.default_rng([runtime.seed, 3])
         self.window_s = cfg.channel.n_samples / cfg.channel.fs_hz
         self.next_t0_s: float | None = None
-        self.skipped: dict[str, int] = {"no_beacon": 0, "no_track": 0}
+        self.skipped: dict[str, int] = {"no_beacon": 0, "no_track": 0, "wav_ended": 0}
+        self.wav: WavSource | None = None
+        if cfg.source == "wav":  # a missing or wrong file stops start-up, naming the file
+            ch = cfg.channel
+            samples = load_wav(cfg.wav_path, len(ch.hydrophones_m), ch.fs_hz, cfg.wav_gain)
+            self.wav = WavSource(samples, ch.fs_hz, ch.n_samples, cfg.wav_loop)
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, ShipState):
@@ -76,21 +98,28 @@ class AcquisitionService(Service[AcquisitionConfig]):
         t0 = self.next_t0_s
         if t0 + self.window_s > t_s + 1e-9:
             return
-        if self.beacon is None:
+        if self.wav is not None:
+            wav_buf = self.wav.buffer(t0)
+            if wav_buf is None:
+                self.skipped["wav_ended"] += 1
+                return
+            buf = wav_buf
+        elif self.beacon is None:
             self.skipped["no_beacon"] += 1
             return
-        if len(self.ship_rows) < 1 or len(self.auv_rows) < 1 or self.depth_m is None:
+        elif len(self.ship_rows) < 1 or len(self.auv_rows) < 1 or self.depth_m is None:
             self.skipped["no_track"] += 1
             return
-        buf = synthesize_buffer(
-            t0,
-            np.array(self.ship_rows),
-            np.array(self.auv_rows),
-            self.depth_m,
-            self.beacon,
-            self.cfg.channel,
-            self.rng,
-        )
+        else:
+            buf = synthesize_buffer(
+                t0,
+                np.array(self.ship_rows),
+                np.array(self.auv_rows),
+                self.depth_m,
+                self.beacon,
+                self.cfg.channel,
+                self.rng,
+            )
         quantized = buf.samples.dtype == np.int16
         self.out.publish(
             "buffer",

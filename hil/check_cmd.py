@@ -1,0 +1,473 @@
+"""`hil check NAME`: listen to whatever claims to be service NAME and check it against the protocol.
+
+The topics checked are the service's declared ``OUTPUTS`` (``services/NAME/service.py``) with
+the rates of the ``TOPICS`` table (``shared/protocol.py``). For each output topic:
+
+* ``received``  at least one message in the listening window (topics without a fixed rate may
+  stay silent);
+* ``decode``    every message decodes and validates as the topic's type;
+* ``rate``      the mean rate is within ``--tolerance`` of the nominal one (wall clock in
+  realtime; simulated time, from the headers, in lockstep);
+* ``seq``       sequence numbers go up by exactly one (no gap, no duplicate, no reordering);
+* ``time``      header times strictly increase;
+
+for acquisition buffers also ``shape`` (channels x samples), ``sample rate`` and ``windows``
+(``t_s = t0 + n / fs`` and each window starts where the previous ended); and for the service:
+``alive`` (liveliness token), ``status`` (optional JSON status answer), ``clock`` (realtime:
+buffers arrive no later than the localizer accepts, measured against the run's time beacons)
+and ``done`` (lockstep: a Done for every tick). One PASS/FAIL/SKIP line per check with the
+reason; the exit status is 1 when any check fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import itertools
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from hil.join import JoinError, Target, add_target_args, open_session, resolve_target
+from shared.bus import query_json
+from shared.protocol import (
+    SERVICES,
+    TOPICS,
+    AcqBuffer,
+    ClockTick,
+    DecodeError,
+    Done,
+    Message,
+    Topic,
+    alive_key,
+    decode,
+    done_key,
+    status_key,
+)
+from shared.runtime import Service
+
+
+@dataclass(frozen=True)
+class Check:
+    """One line of the report: ``ok`` True (PASS), False (FAIL) or None (SKIP)."""
+
+    ok: bool | None
+    what: str
+    reason: str
+
+    def line(self) -> str:
+        word = {True: "PASS", False: "FAIL", None: "SKIP"}[self.ok]
+        return f"{word}  {self.what:<24} {self.reason}"
+
+
+@dataclass(frozen=True)
+class Expect:
+    """What an acquisition buffer must look like."""
+
+    n_channels: int = 4
+    n_samples: int = 500
+    fs_hz: float = 10_000.0
+    max_age_s: float = 0.5
+
+
+def service_class(name: str) -> type[Service[Any]]:
+    """The Service subclass of ``services/<name>/service.py``."""
+    if name not in SERVICES:
+        raise KeyError(f"unknown service {name!r}; one of {', '.join(SERVICES)}")
+    mod = importlib.import_module(f"services.{name}.service")
+    for obj in vars(mod).values():
+        if isinstance(obj, type) and issubclass(obj, Service) and name == obj.NAME:
+            return obj
+    raise KeyError(f"services/{name}/service.py declares no Service named {name!r}")
+
+
+class Listener:
+    """Collects a service's outputs, its dones, the clock and its liveliness."""
+
+    def __init__(self, session: zenoh.Session, target: Target, name: str, topics: list[Topic]):
+        self.name = name
+        self.msgs: dict[str, list[tuple[float, bytes]]] = {t.name: [] for t in topics}
+        self.ticks: list[tuple[float, bytes]] = []
+        self.dones: list[tuple[float, bytes]] = []
+        self.alive_seen = False
+        self._subs: list[Any] = []
+        for t in topics:
+            self._subs.append(
+                session.declare_subscriber(t.key(target.prefix, target.vehicle), self._sink(t.name))
+            )
+        self._subs.append(
+            session.declare_subscriber(
+                TOPICS["tick"].key(target.prefix, target.vehicle), self._append(self.ticks)
+            )
+        )
+        self._subs.append(
+            session.declare_subscriber(
+                done_key(target.prefix, target.vehicle, name), self._append(self.dones)
+            )
+        )
+        self._lock = threading.Lock()
+        self._alive_sub = session.liveliness().declare_subscriber(
+            alive_key(target.prefix, target.vehicle, name), self._on_alive, history=True
+        )
+
+    def _sink(self, topic: str) -> Any:
+        return self._append(self.msgs[topic])
+
+    @staticmethod
+    def _append(into: list[tuple[float, bytes]]) -> Any:
+        def cb(sample: zenoh.Sample) -> None:
+            into.append((time.monotonic(), sample.payload.to_bytes()))
+
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive_seen = True
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._alive_sub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# The checks (pure functions of what was collected)
+
+
+def _decoded(
+    topic: Topic, items: list[tuple[float, bytes]]
+) -> tuple[list[tuple[float, Message]], list[str]]:
+    ok, bad = [], []
+    for t, payload in items:
+        try:
+            ok.append((t, decode(payload, topic.message)))
+        except DecodeError as exc:
+            bad.append(str(exc))
+    return ok, bad
+
+
+def clock_mode(ticks: list[tuple[float, bytes]]) -> tuple[str, float | None]:
+    """('lockstep' | 'realtime' | 'none', epoch estimate) from the clock topic."""
+    decoded = []
+    for t, p in ticks:
+        try:
+            decoded.append((t, decode(p, ClockTick)))
+        except DecodeError:
+            continue
+    if not decoded:
+        return "none", None
+    if len(decoded) >= 3:
+        spans = [b.t_s - a.t_s for (_, a), (_, b) in itertools.pairwise(decoded)]
+        if max(spans) < 0.5:
+            return "lockstep", None
+    # Realtime time beacons carry the run's time at publication: epoch = arrival - t_s.
+    return "realtime", min(t - m.t_s for t, m in decoded)
+
+
+def check_topic(
+    topic: Topic,
+    items: list[tuple[float, bytes]],
+    clock: str,
+    listened_s: float,
+    tolerance: float,
+) -> tuple[list[Check], list[tuple[float, Message]]]:
+    """The generic checks of one output topic."""
+    key = topic.suffix
+    out: list[Check] = []
+    if not items:
+        if topic.rate_hz > 0:
+            out.append(Check(False, f"{key} received", f"no message in {listened_s:.1f} s"))
+        else:
+            out.append(Check(None, f"{key} received", "none (sent on demand only)"))
+        return out, []
+    good, bad = _decoded(topic, items)
+    n = len(items)
+    if bad:
+        out.append(
+            Check(
+                False,
+                f"{key} decode",
+                f"{len(bad)} of {n} rejected as {topic.message.__name__}; last: {bad[-1]}",
+            )
+        )
+    else:
+        out.append(Check(True, f"{key} decode", f"{n} of {n} decode as {topic.message.__name__}"))
+    if topic.rate_hz > 0:
+        if clock == "lockstep":
+            times = [m.t_s for _, m in good]
+            basis = "simulated time (lockstep)"
+        else:
+            times = [t for t, _ in items]
+            basis = "wall clock"
+        min_n = max(3, math.ceil(topic.rate_hz) + 1)
+        if len(times) < min_n or times[-1] <= times[0]:
+            out.append(
+                Check(
+                    None,
+                    f"{key} rate",
+                    f"{len(times)} messages: too few to measure (listen longer)",
+                )
+            )
+        else:
+            rate = (len(times) - 1) / (times[-1] - times[0])
+            err = abs(rate - topic.rate_hz) / topic.rate_hz
+            text = (
+                f"{rate:.2f} Hz ({basis}), nominal {topic.rate_hz:g} Hz ± {100 * tolerance:.0f} %"
+            )
+            out.append(Check(err <= tolerance, f"{key} rate", text))
+    seqs = [m.seq for _, m in good]
+    gaps = [(a, b) for a, b in itertools.pairwise(seqs) if b > a + 1]
+    back = [(a, b) for a, b in itertools.pairwise(seqs) if b <= a]
+    if not seqs:
+        out.append(Check(None, f"{key} seq", "nothing decoded"))
+    elif gaps or back:
+        parts = []
+        if gaps:
+            lost = sum(b - a - 1 for a, b in gaps)
+            parts.append(
+                f"{len(gaps)} gap(s), {lost} number(s) missing, first {gaps[0][0]} -> {gaps[0][1]}"
+            )
+        if back:
+            parts.append(f"{len(back)} went back or repeated, first {back[0][0]} -> {back[0][1]}")
+        out.append(Check(False, f"{key} seq", "; ".join(parts)))
+    else:
+        out.append(Check(True, f"{key} seq", f"{seqs[0]} .. {seqs[-1]}, consecutive"))
+    ts = [m.t_s for _, m in good]
+    stuck = [i for i in range(1, len(ts)) if ts[i] <= ts[i - 1]]
+    if not ts:
+        out.append(Check(None, f"{key} time", "nothing decoded"))
+    elif stuck:
+        i = stuck[0]
+        out.append(
+            Check(
+                False,
+                f"{key} time",
+                f"{len(stuck)} not increasing; first t_s {ts[i - 1]:.6f} -> {ts[i]:.6f} "
+                f"(seq {seqs[i]})",
+            )
+        )
+    else:
+        out.append(Check(True, f"{key} time", f"t_s {ts[0]:.3f} .. {ts[-1]:.3f} s, increasing"))
+    return out, good
+
+
+def check_buffers(good: list[tuple[float, Message]], expect: Expect) -> list[Check]:
+    """Shape, sample rate and window continuity of acquisition buffers."""
+    bufs = [m for _, m in good if isinstance(m, AcqBuffer)]
+    if not bufs:
+        return []
+    out = []
+    wrong = [
+        b for b in bufs if (b.n_channels, b.n_samples) != (expect.n_channels, expect.n_samples)
+    ]
+    want = f"{expect.n_channels} x {expect.n_samples}"
+    if wrong:
+        shapes = sorted({f"{b.n_channels} x {b.n_samples}" for b in wrong})
+        out.append(
+            Check(
+                False,
+                "acq/buffer shape",
+                f"{len(wrong)} of {len(bufs)} buffers are {', '.join(shapes)}, expected {want}",
+            )
+        )
+    else:
+        out.append(Check(True, "acq/buffer shape", f"all {len(bufs)} buffers are {want}"))
+    bad_fs = [b.fs_hz for b in bufs if abs(b.fs_hz - expect.fs_hz) > 1e-6 * expect.fs_hz]
+    if bad_fs:
+        out.append(
+            Check(
+                False,
+                "acq/buffer sample rate",
+                f"{len(bad_fs)} buffers at {bad_fs[0]:g} Hz, expected {expect.fs_hz:g} Hz",
+            )
+        )
+    else:
+        out.append(Check(True, "acq/buffer sample rate", f"{expect.fs_hz:g} Hz"))
+    problems = []
+    for b in bufs:
+        end = b.t0_s + b.n_samples / b.fs_hz
+        if abs(b.t_s - end) > 1e-6:
+            problems.append(f"seq {b.seq}: t_s {b.t_s:.6f} is not t0 + n/fs = {end:.6f}")
+            break
+    for a, b in itertools.pairwise(bufs):
+        if b.seq <= a.seq:
+            continue
+        expected = a.t0_s + (b.seq - a.seq) * a.n_samples / a.fs_hz
+        if abs(b.t0_s - expected) > 1e-6:
+            problems.append(
+                f"seq {b.seq}: window starts at {b.t0_s:.6f} s, the previous ended at "
+                f"{a.t0_s + a.n_samples / a.fs_hz:.6f} s"
+            )
+            break
+    if problems:
+        out.append(Check(False, "acq/buffer windows", "; ".join(problems)))
+    else:
+        out.append(Check(True, "acq/buffer windows", "t_s = t0 + n/fs, windows contiguous"))
+    return out
+
+
+def check_age(
+    good: list[tuple[float, Message]], epoch: float | None, max_age_s: float, key: str
+) -> Check:
+    """Realtime: how late messages arrive relative to the time they carry."""
+    if epoch is None or not good:
+        return Check(None, f"{key} clock", "no realtime run clock seen (no time beacon)")
+    ages = [t - epoch - m.t_s for t, m in good]
+    worst, first = max(ages), min(ages)
+    text = (
+        f"arrive {1000 * first:.0f} .. {1000 * worst:.0f} ms after their t_s "
+        f"(accepted up to {1000 * max_age_s:.0f} ms)"
+    )
+    return Check(first > -0.1 and worst <= max_age_s, f"{key} clock", text)
+
+
+def check_dones(dones: list[tuple[float, bytes]], name: str) -> Check:
+    ds = []
+    for _, p in dones:
+        try:
+            ds.append(decode(p, Done))
+        except DecodeError as exc:
+            return Check(False, "done", f"a Done of {name} does not decode: {exc}")
+    if not ds:
+        return Check(False, "done", f"lockstep ticks run but {name} published no Done")
+    ticks = [d.tick for d in ds]
+    skipped = [(a, b) for a, b in itertools.pairwise(ticks) if b != a + 1]
+    if skipped:
+        return Check(False, "done", f"ticks not consecutive: {skipped[0][0]} -> {skipped[0][1]}")
+    for a, b in itertools.pairwise(ds):
+        ca, cb = a.counts(), b.counts()
+        if any(cb.get(k, 0) < v for k, v in ca.items()):
+            return Check(False, "done", f"put counts went down at tick {b.tick}")
+    return Check(True, "done", f"ticks {ticks[0]} .. {ticks[-1]}, counts non-decreasing")
+
+
+def expect_from_run(run_dir: Path | None, base: Expect) -> Expect:
+    """Buffer shape and rate from the run's acquisition config, when the run folder has it."""
+    if run_dir is None:
+        return base
+    try:
+        data = json.loads((run_dir / "config" / "acquisition.json").read_text(encoding="utf-8"))
+        ch = data["service"]["channel"]
+        return Expect(
+            n_channels=len(ch["hydrophones_m"]),
+            n_samples=int(ch["n_samples"]),
+            fs_hz=float(ch["fs_hz"]),
+            max_age_s=base.max_age_s,
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return base
+
+
+def run_check(
+    session: zenoh.Session,
+    target: Target,
+    name: str,
+    listen_s: float,
+    tolerance: float = 0.1,
+    expect: Expect | None = None,
+) -> list[Check]:
+    """Listen ``listen_s`` seconds and return every check (see the module docstring)."""
+    cls = service_class(name)
+    topics = [TOPICS[t] for t in cls.OUTPUTS]
+    expect = expect or Expect()
+    lis = Listener(session, target, name, topics)
+    t0 = time.monotonic()
+    try:
+        time.sleep(listen_s)
+    finally:
+        lis.close()
+    listened = time.monotonic() - t0
+    clock, epoch = clock_mode(lis.ticks)
+    checks = [
+        Check(
+            lis.alive_seen,
+            "alive",
+            f"liveliness token on {alive_key(target.prefix, target.vehicle, name)}"
+            + ("" if lis.alive_seen else ": none seen"),
+        )
+    ]
+    replies = query_json(session, status_key(target.prefix, target.vehicle, name), 2.0)
+    if replies:
+        checks.append(Check(True, "status", f"answers JSON ({len(replies[0])} fields)"))
+    else:
+        checks.append(Check(None, "status", "no answer to the status query (optional)"))
+    for topic in topics:
+        got, good = check_topic(topic, lis.msgs[topic.name], clock, listened, tolerance)
+        checks += got
+        if topic.message is AcqBuffer:
+            checks += check_buffers(good, expect)
+        if clock == "realtime" and topic.rate_hz > 0 and good:
+            checks.append(check_age(good, epoch, expect.max_age_s, topic.suffix))
+    if clock == "lockstep":
+        checks.append(check_dones(lis.dones, name))
+    return checks
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "check",
+        help="check a device (or emulated service) against the protocol: PASS/FAIL per check",
+        description=(
+            "Listen to whatever claims to be service NAME and check each of its output topics: "
+            "every message decodes, rates within tolerance, sequence numbers and timestamps "
+            "monotonic without gaps, and for acquisition buffers the shape, sample rate and "
+            "window continuity. Prints PASS/FAIL per check; exits 1 on any FAIL."
+        ),
+    )
+    p.add_argument("name", choices=SERVICES, help="the service the device claims to be")
+    add_target_args(p)
+    p.add_argument(
+        "--for",
+        dest="listen_s",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="seconds to listen (default 3)",
+    )
+    p.add_argument("--tolerance", type=float, default=0.1, help="relative rate tolerance")
+    p.add_argument("--channels", type=int, help="expected channels (default: run's, else 4)")
+    p.add_argument("--samples", type=int, help="expected samples per buffer (default 500)")
+    p.add_argument("--fs", type=float, help="expected sample rate, Hz (default 10000)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        target = resolve_target(args)
+        session = open_session(target)
+    except JoinError as exc:
+        print(f"hil check: {exc}", file=sys.stderr)
+        return 2
+    try:
+        base = expect_from_run(target.run_dir, Expect())
+        expect = Expect(
+            n_channels=args.channels or base.n_channels,
+            n_samples=args.samples or base.n_samples,
+            fs_hz=args.fs or base.fs_hz,
+            max_age_s=base.max_age_s,
+        )
+        print(
+            f"hil check {args.name}: listening {args.listen_s:g} s on "
+            f"{', '.join(target.connect)} ({target.base})",
+            flush=True,
+        )
+        checks = run_check(session, target, args.name, args.listen_s, args.tolerance, expect)
+    finally:
+        session.close()
+    for c in checks:
+        print(c.line())
+    failed = [c for c in checks if c.ok is False]
+    passed = sum(1 for c in checks if c.ok)
+    verdict = "FAIL" if failed else "PASS"
+    print(
+        f"check {args.name}: {verdict} ({passed} passed, {len(failed)} failed, "
+        f"{len(checks) - passed - len(failed)} skipped)"
+    )
+    return 1 if failed else 0

@@ -1,0 +1,239 @@
+"""`hil monitor`: a live table of every topic of a run, and of who is alive.
+
+Per key: messages, rate and jitter (over the last few seconds), payload size, sequence gaps
+(and sequence numbers that went back: duplicates or reordering), decode errors with the last
+reason; plus which services hold a liveliness token. Refreshes every second until Ctrl-C;
+``--once S`` listens S seconds, prints one table (or JSON with ``--json``) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hil.join import JoinError, Target, add_target_args, open_session, resolve_target
+from hil.record import header_seq, message_class_for, split_key
+from shared.protocol import SERVICES, TOPICS, DecodeError, Message, decode
+
+_WINDOW_S = 5.0
+
+
+@dataclass
+class KeyStats:
+    """What arrived on one key."""
+
+    key: str
+    expect: type[Message] | None
+    count: int = 0
+    bytes_total: int = 0
+    last_size: int = 0
+    last_seq: int | None = None
+    gaps: int = 0
+    missing: int = 0
+    backwards: int = 0
+    errors: int = 0
+    last_error: str = ""
+    arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+
+    def add(self, payload: bytes, t_mono: float) -> None:
+        self.count += 1
+        self.last_size = len(payload)
+        self.bytes_total += len(payload)
+        self.arrivals.append(t_mono)
+        try:
+            decode(payload, self.expect)
+        except DecodeError as exc:
+            self.errors += 1
+            self.last_error = str(exc)
+            return
+        seq = header_seq(payload)
+        if self.last_seq is not None:
+            if seq > self.last_seq + 1:
+                self.gaps += 1
+                self.missing += seq - self.last_seq - 1
+            elif seq <= self.last_seq:
+                self.backwards += 1
+        self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
+
+    def rate_jitter(self, now: float, window_s: float) -> tuple[float | None, float | None]:
+        """Messages per second and std of the arrival intervals (s) over the last window."""
+        t = np.array([a for a in self.arrivals if a >= now - window_s])
+        if len(t) < 2 or t[-1] <= t[0]:
+            return None, None
+        dt = np.diff(t)
+        return (len(t) - 1) / float(t[-1] - t[0]), float(np.std(dt)) if len(dt) > 1 else 0.0
+
+
+class Monitor:
+    """Listens to ``key_expr`` and to the liveliness tokens of a run; see the module docstring."""
+
+    def __init__(self, session: zenoh.Session, target: Target, key_expr: str) -> None:
+        self.target = target
+        self.stats: dict[str, KeyStats] = {}
+        self.alive: set[str] = set()
+        self.t0 = time.monotonic()
+        self._q: queue.SimpleQueue[tuple[str, bytes, float]] = queue.SimpleQueue()
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key_expr, on_sample)
+        self._alive_sub = session.liveliness().declare_subscriber(
+            f"{target.base}/alive/*", self._on_alive, history=True
+        )
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+
+    def pump(self, until: float) -> None:
+        """Take in what arrived, until ``until`` (monotonic)."""
+        while True:
+            timeout = until - time.monotonic()
+            if timeout <= 0:
+                timeout = 0.0
+            try:
+                key, payload, t = self._q.get(timeout=timeout) if timeout else self._q.get_nowait()
+            except queue.Empty:
+                return
+            st = self.stats.get(key)
+            if st is None:
+                _p, _v, suffix = split_key(key)
+                st = self.stats[key] = KeyStats(key, message_class_for(suffix))
+            st.add(payload, t)
+
+    def snapshot(self, window_s: float) -> dict[str, Any]:
+        now = time.monotonic()
+        rows = []
+        for key in sorted(self.stats):
+            st = self.stats[key]
+            rate, jitter = st.rate_jitter(now, window_s)
+            _p, _v, suffix = split_key(key)
+            nominal = next((t.rate_hz for t in TOPICS.values() if t.suffix == suffix), None)
+            rows.append(
+                {
+                    "key": key,
+                    "type": st.expect.__name__ if st.expect else "?",
+                    "count": st.count,
+                    "rate_hz": rate,
+                    "nominal_hz": nominal,
+                    "jitter_ms": None if jitter is None else 1000 * jitter,
+                    "size_b": st.last_size,
+                    "gaps": st.gaps,
+                    "missing": st.missing,
+                    "backwards": st.backwards,
+                    "errors": st.errors,
+                    "last_error": st.last_error,
+                }
+            )
+        with self._lock:
+            alive = sorted(self.alive)
+        return {
+            "connect": list(self.target.connect),
+            "prefix": self.target.prefix,
+            "vehicle": self.target.vehicle,
+            "listened_s": now - self.t0,
+            "alive": alive,
+            "missing": [s for s in SERVICES if s not in alive],
+            "topics": rows,
+        }
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._alive_sub.undeclare()
+
+
+def _num(v: float | None, fmt: str) -> str:
+    return "-" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+def render(snap: dict[str, Any]) -> str:
+    """The table as text."""
+    base = f"{snap['prefix']}/{snap['vehicle']}/"
+    lines = [
+        f"hil monitor  {', '.join(snap['connect'])}  {base}**  "
+        f"({snap['listened_s']:.0f} s)  {time.strftime('%H:%M:%S')}",
+        "alive: "
+        + (", ".join(snap["alive"]) or "nobody")
+        + (f"   not alive: {', '.join(snap['missing'])}" if snap["missing"] else ""),
+        "",
+        f"{'key':<26} {'type':<13} {'msgs':>7} {'rate Hz':>8} {'nom':>5} {'jit ms':>7} "
+        f"{'size B':>7} {'gaps':>5} {'back':>5} {'errors':>6}  last error",
+    ]
+    for r in snap["topics"]:
+        key = r["key"][len(base) :] if r["key"].startswith(base) else r["key"]
+        nom = "-" if not r["nominal_hz"] else f"{r['nominal_hz']:g}"
+        lines.append(
+            f"{key:<26} {r['type']:<13} {r['count']:>7} {_num(r['rate_hz'], '.1f'):>8} {nom:>5} "
+            f"{_num(r['jitter_ms'], '.1f'):>7} {r['size_b']:>7} {r['gaps']:>5} "
+            f"{r['backwards']:>5} {r['errors']:>6}  {r['last_error'][:60]}"
+        )
+    if not snap["topics"]:
+        lines.append("(no message yet)")
+    return "\n".join(lines)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "monitor",
+        help="live table of a run's topics: rate, jitter, size, gaps, decode errors, alive",
+        description=(
+            "Listen to a running emulation (or a device) and show, per key, the message rate "
+            "and jitter, payload size, sequence gaps, decode errors with the last reason, and "
+            "which services are alive. Refreshes every second until Ctrl-C."
+        ),
+    )
+    p.add_argument("keyexpr", nargs="?", help="what to watch (default: PREFIX/VEHICLE/**)")
+    add_target_args(p)
+    p.add_argument("--once", type=float, metavar="S", help="listen S seconds, print, exit")
+    p.add_argument("--json", action="store_true", help="with --once: print JSON, not a table")
+    p.add_argument(
+        "--window", type=float, default=_WINDOW_S, help="seconds the rate is measured over"
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        target = resolve_target(args)
+        session = open_session(target)
+    except JoinError as exc:
+        print(f"hil monitor: {exc}", file=sys.stderr)
+        return 2
+    mon = Monitor(session, target, args.keyexpr or f"{target.base}/**")
+    stop = threading.Event()
+    if args.once is None:
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        if args.once is not None:
+            mon.pump(time.monotonic() + args.once)
+            snap = mon.snapshot(max(args.once, 1e-3))
+            print(json.dumps(snap, indent=1) if args.json else render(snap))
+            return 0
+        tty = sys.stdout.isatty()
+        while not stop.is_set():
+            mon.pump(time.monotonic() + 1.0)
+            text = render(mon.snapshot(args.window))
+            print(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"), flush=True)
+        return 0
+    finally:
+        mon.close()
+        session.close()
