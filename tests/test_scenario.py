@@ -113,3 +113,11 @@ def test_compose_file_names_existing_services() -> None:
     proc = subprocess.run([exe, "-f", str(root / "compose.yaml"), "config"], capture_output=True,
                           text=True, timeout=60, check=False)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_cli_reports_bad_override_and_exits_2() -> None:
+    proc = subprocess.run([sys.executable, "-m", "hil", "run", "nominal", "--duration", "-1"],
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 2
+    assert "bad option" in proc.stderr and "duration_s" in proc.stderr
+    assert "Traceback" not in proc.stderr
