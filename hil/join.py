@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,14 +93,24 @@ def resolve_target(args: argparse.Namespace) -> Target:
     )
 
 
-def open_session(target: Target) -> zenoh.Session:
+def open_session(target: Target, timeout_s: float = 3.0) -> zenoh.Session:
     """A client session to the target (raises :class:`JoinError` when nothing answers)."""
+    # Peer mode reaches both a run's router and a device that listens itself (a client
+    # session connected to a peer gets no data from it).
     cfg = BusConfig(
-        prefix=target.prefix, vehicle=target.vehicle, mode="client", connect=target.connect
+        prefix=target.prefix, vehicle=target.vehicle, mode="peer", connect=target.connect
     )
     try:
-        return zenoh.open(zenoh_config(cfg))
+        session = zenoh.open(zenoh_config(cfg))
     except Exception as exc:  # zenoh raises its own ZError
-        raise JoinError(
-            f"cannot connect to {', '.join(target.connect)}: {exc} (is the run still going?)"
-        ) from None
+        raise JoinError(f"cannot connect to {', '.join(target.connect)}: {exc}") from None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:  # a peer retries silently: see that someone answered
+        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
+            return session
+        time.sleep(0.01)
+    session.close()
+    raise JoinError(
+        f"nothing answers at {', '.join(target.connect)} (is the run still going? "
+        "is the device listening there?)"
+    )

@@ -241,10 +241,15 @@ class Recorder:
         self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in stop()
         self._log = McapLog(self._stream)
         self._log.metadata("run", self.meta)
-        cfg = BusConfig(
-            prefix=self.prefix, vehicle=self.vehicle, mode="client", connect=self.connect
-        )
+        # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
+        cfg = BusConfig(prefix=self.prefix, vehicle=self.vehicle, mode="peer", connect=self.connect)
         self._session = zenoh.open(zenoh_config(cfg))
+        deadline = time.monotonic() + 3.0
+        info = self._session.info
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() > deadline:  # a peer session retries silently
+                raise RuntimeError(f"nothing answers at {', '.join(self.connect)}")
+            time.sleep(0.01)
         put = self._q.put
 
         def on_sample(sample: zenoh.Sample) -> None:

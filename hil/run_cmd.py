@@ -153,7 +153,7 @@ def execute(
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
     if listen:
-        opts = replace(opts, listen=listen)
+        opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     with recording_run(record, opts, meta) as rec_opts:
         rec = run_scenario(sc, rec_opts)
