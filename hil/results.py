@@ -81,6 +81,11 @@ def _sorted(msgs: Sequence[Any]) -> list[Any]:
 def build_series(messages: dict[str, list[Any]]) -> Series:
     """Join the recorded topics on the AUV truth times (sample-and-hold for the others)."""
     auv: list[AuvState] = _sorted(messages.get("auv_truth", []))
+    ship: list[ShipState] = _sorted(messages.get("ship_truth", []))
+    if ship:
+        # In realtime the first AUV states can come before the first ship state: start the
+        # series where both exist, so no row holds an unknown ship position.
+        auv = [m for m in auv if m.t_s >= ship[0].t_s - 1e-9]
     if not auv:
         raise ValueError("no AUV state was recorded: the run produced nothing to evaluate")
     t = np.array([m.t_s for m in auv])
@@ -92,7 +97,6 @@ def build_series(messages: dict[str, list[Any]]) -> Series:
     d["auv_v_mps"] = np.array([m.v_mps for m in auv])
     d["auv_r_rps"] = np.array([m.r_rps for m in auv])
 
-    ship: list[ShipState] = _sorted(messages.get("ship_truth", []))
     ts = np.array([m.t_s for m in ship])
     ship_xyh = np.array([[m.x_m, m.y_m, m.heading_rad] for m in ship]).reshape(-1, 3)
     held = _last_at_or_before(t, ts, ship_xyh, math.nan)

@@ -94,6 +94,7 @@ def test_realtime_run_is_sane(tmp_path: Path, no_orphans: None) -> None:
     assert 9.0 <= doc["wall_s"] <= 14.0
     assert doc["t_a_s"] is not None and 3.0 <= doc["t_a_s"] <= 9.0
     assert doc["loc_rmse_m"] is not None and doc["loc_rmse_m"] < 0.3
+    assert all(np.isfinite(doc[k]) for k in ("rmse_x_m", "rmse_y_m", "rmse_theta_rad"))
     series = read_series_csv(out / "series.csv")
     assert 150 <= len(series.t) <= 210  # about 20 AUV states per second
     for s in doc["services"]:
