@@ -9,11 +9,13 @@ from collections.abc import Sequence
 from hil import (
     check_cmd,
     compare_cmd,
+    fault_cmd,
     models_cmd,
     monitor_cmd,
     record_cmd,
     replay_cmd,
     run_cmd,
+    sweep_cmd,
 )
 
 
@@ -30,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     run_cmd.add_parser(sub)
     compare_cmd.add_parser(sub)
     models_cmd.add_parser(sub)
+    fault_cmd.add_parser(sub)
+    sweep_cmd.add_parser(sub)
     monitor_cmd.add_parser(sub)
     check_cmd.add_parser(sub)
     record_cmd.add_parser(sub)

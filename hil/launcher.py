@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from hil.scenario import Scenario
@@ -35,6 +36,8 @@ from services.modem.service import ModemService
 from services.plant.service import PlantService
 from services.ship.service import ShipService
 from shared.bus import Bus, BusConfig, query_json, session_locators
+from shared.config import to_mapping
+from shared.faults import Supervisor
 from shared.protocol import (
     SERVICES,
     TOPICS,
@@ -101,6 +104,11 @@ class RunRecord:
     ticks: int
     router_locator: str
     rejected_by_harness: int = 0
+    # Service faults (docs/faults.md): restarts per service, kill/death/restart events, and
+    # the last status of each incarnation that was killed (its counters are not lost).
+    restarts: dict[str, int] = field(default_factory=dict)
+    service_events: list[dict[str, Any]] = field(default_factory=list)
+    retired_statuses: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
 
 def _child_env(extra: dict[str, str]) -> dict[str, str]:
@@ -127,6 +135,8 @@ class Launcher:
         self.stopping = False
         self._alive_sub: Any = None
         self.locator = ""
+        self.supervisor = Supervisor(scenario.faults)
+        self.retired: dict[str, list[dict[str, Any]]] = {}
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -146,7 +156,7 @@ class Launcher:
         return [
             f"{name} (exit code {p.returncode})"
             for name, p in self.procs.items()
-            if p.poll() is not None
+            if p.poll() is not None and name not in self.supervisor.down
         ]
 
     def _log_tail(self, name: str, lines: int = 8) -> str:
@@ -201,7 +211,7 @@ class Launcher:
             )
             path = cfg_dir / f"{name}.json"
             write_service_config(
-                path, self._service_config(name), bus, runtime, self.sc.faults or None
+                path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
             )
             if name in self.opts.external:
                 continue
@@ -308,6 +318,7 @@ class Launcher:
         next_report = 0.0
         for k in range(n_ticks + 1):
             t_s = k * dt
+            self._supervise_lockstep(k, t_s)
             tick_pub.publish(ClockTick(seq=0, t_s=t_s, tick=k, dt_s=dt))
             t_issue = time.monotonic()
             last_check = t_issue
@@ -319,7 +330,7 @@ class Launcher:
                 now = time.monotonic()
                 if now - last_check > 0.05:
                     last_check = now
-                    dead = self._dead_services()
+                    dead = self._unsupervised_deaths(t_s, k)
                     if dead:
                         name = dead[0].split(" ")[0]
                         raise RunError(
@@ -362,7 +373,8 @@ class Launcher:
             if now >= next_report:
                 self._progress(f"  t = {now - epoch:6.1f} / {self.sc.duration_s:g} s (realtime)")
                 next_report += max(self.sc.duration_s / 10, 1.0)
-            dead = self._dead_services()
+            self._supervise_realtime(now - epoch, epoch)
+            dead = self._unsupervised_deaths(now - epoch, -1)
             if dead:
                 name = dead[0].split(" ")[0]
                 raise RunError(
@@ -370,6 +382,144 @@ class Launcher:
                 )
             self._drain(min(0.05, max(end - now, 0.0)))
         return int(self.sc.duration_s / self.sc.dt_s)
+
+    # -- service faults (docs/faults.md) -----------------------------------------------------
+    def _supervise_lockstep(self, k: int, t_s: float) -> None:
+        """Before tick k: planned kills, due restarts, and a proxy done for each service that
+        is down (so the clock does not stall on it)."""
+        sup = self.supervisor
+        for name in sup.kills_due(t_s):
+            self._kill(name, t_s)
+        for name in sup.restarts_due(t_s):
+            self._restart(name, k, t_s, 0.0)
+        for name in sup.down:
+            self._proxy_done(name, k, t_s)
+
+    def _supervise_realtime(self, t_s: float, epoch: float) -> None:
+        sup = self.supervisor
+        for name in sup.kills_due(t_s):
+            self._kill(name, t_s)
+        for name in sup.restarts_due(t_s):
+            self._restart(name, int(t_s / self.sc.dt_s), t_s, epoch)
+
+    def _unsupervised_deaths(self, t_s: float, k: int) -> list[str]:
+        """Dead services that stop the run; a supervised one is marked down instead."""
+        out = []
+        for entry in self._dead_services():
+            name = entry.split(" ")[0]
+            if not self.supervisor.supervised(name):
+                out.append(entry)
+                continue
+            code = self.procs[name].returncode
+            self._progress(f"  {name} died (exit code {code}) at t = {t_s:.2f} s")
+            self.supervisor.on_death(name, t_s, f"exit code {code}")
+            if k >= 0 and self._done_tick(name) < k:
+                self._proxy_done(name, k, t_s)
+        return out
+
+    def _last_counts(self, name: str) -> dict[int, int]:
+        d = self.dones[name]
+        if d is not None:
+            return d.counts()
+        return {TOPICS[t].id: 0 for t in SERVICE_CLASSES[name].OUTPUTS}
+
+    def _proxy_done(self, name: str, k: int, t_s: float) -> None:
+        """Publish done(k) for ``name`` with the put counts it had reached: its readers then
+        wait for exactly what it put before it died, and step without it."""
+        assert self.bus is not None
+        counts = self._last_counts(name)
+        done = Done(
+            seq=k,
+            t_s=t_s,
+            tick=k,
+            n_topics=len(counts),
+            topic_ids=np.array(list(counts), np.uint32),
+            put_counts=np.array(list(counts.values()), np.uint32),
+        )
+        self.dones[name] = done
+        self.bus.put_key(done_key(self.opts.prefix, self.opts.vehicle, name), done.encode())
+
+    def _kill(self, name: str, t_s: float) -> None:
+        p = self.procs.get(name)
+        if p is None or p.poll() is not None:
+            log.warning("cannot kill %s at t = %.2f s: not a running child", name, t_s)
+            return
+        assert self.bus is not None
+        # Its last counters: the successor continues its sequence numbers from them.
+        key = status_key(self.opts.prefix, self.opts.vehicle, name)
+        self.retired.setdefault(name, []).extend(query_json(self.bus.session, key, 1.0)[:1])
+        p.kill()
+        p.wait(timeout=5.0)
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            with self.alive_lock:
+                if name not in self.alive:
+                    break
+            time.sleep(0.005)
+        self._progress(f"  killed {name} (SIGKILL) at t = {t_s:.2f} s")
+        self.supervisor.on_death(name, t_s, "killed (SIGKILL)")
+
+    def _restart(self, name: str, k: int, t_s: float, epoch: float) -> None:
+        """Start ``name`` again; in lockstep it rejoins at tick k (the clock waits for it)."""
+        cls = SERVICE_CLASSES[name]
+        taken = []
+        for topic in cls.INPUTS:
+            producer = TOPICS[topic].publisher
+            d = self.dones.get(producer)
+            if d is not None:
+                taken.append((topic, d.counts().get(TOPICS[topic].id, 0)))
+        last = (self.retired.get(name) or [{}])[-1].get("faults", {})
+        counts = self._last_counts(name)
+        put_base = []
+        for topic in cls.OUTPUTS:
+            n = counts.get(TOPICS[topic].id, 0)
+            put_base.append((topic, n, int(last.get(topic, {}).get("last_seq", n))))
+        runtime = RuntimeConfig(
+            clock=self.sc.clock,
+            dt_s=self.sc.dt_s,
+            epoch_monotonic=epoch,
+            seed=self.sc.seed,
+            start_tick=k,
+            taken_base=tuple(taken),
+            put_base=tuple(put_base),
+        )
+        n_restart = self.supervisor.restarts[name] + 1
+        path = self.opts.out_dir / "config" / f"{name}.restart{n_restart}.json"
+        bus = BusConfig(
+            prefix=self.opts.prefix,
+            vehicle=self.opts.vehicle,
+            mode="client",
+            connect=(self.locator,),
+        )
+        write_service_config(
+            path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
+        )
+        logf = open(self.opts.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115
+        self.procs[name] = proc = subprocess.Popen(
+            [self.opts.python, "-m", f"services.{name}", "--config", str(path)],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=_child_env(self.opts.service_env),
+            start_new_session=True,
+        )
+        logf.close()
+        t_spawn = time.monotonic()
+        deadline = t_spawn + self.opts.startup_timeout_s
+        while True:
+            with self.alive_lock:
+                if name in self.alive:
+                    break
+            if proc.poll() is not None:
+                raise RunError(f"{name} died while restarting:\n{self._log_tail(name)}")
+            if time.monotonic() > deadline:
+                raise RunError(f"{name} did not announce itself after its restart")
+            time.sleep(0.01)
+        self.supervisor.on_restart(name, t_s, k)
+        self._progress(
+            f"  restarted {name} at t = {t_s:.2f} s (tick {k}, pid {proc.pid}, up after "
+            f"{time.monotonic() - t_spawn:.1f} s wall{'; the clock waited' if self.sc.clock == 'lockstep' else ''})"
+        )
 
     # -- stop ---------------------------------------------------------------------------------
     def _collect_status(self) -> dict[str, dict[str, Any]]:
@@ -415,6 +565,7 @@ class Launcher:
                     "vehicle": self.opts.vehicle,
                     "clock": self.sc.clock,
                     "external": list(self.opts.external),
+                    "pid": os.getpid(),
                 },
             )
             self._spawn(locator, 0.0)
@@ -479,6 +630,9 @@ class Launcher:
             ticks=ticks,
             router_locator=locator,
             rejected_by_harness=bad,
+            restarts=dict(self.supervisor.restarts),
+            service_events=list(self.supervisor.events),
+            retired_statuses=self.retired,
         )
 
 

@@ -15,6 +15,7 @@ from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario, load_scenario
 from shared.config import ConfigError, to_mapping
+from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.protocol import SERVICES
 
 METRIC_KEYS = (
@@ -93,7 +94,25 @@ def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]
         "services": services,
         "mpc_failures": int(ctrl.get("mpc_failures", 0)),
     }
+    doc.update(fault_metrics(rec, series))
     return doc, series
+
+
+def fault_metrics(rec: RunRecord, series: Any) -> dict[str, Any]:
+    """Fault accounting of metrics.json (docs/faults.md): per-topic impairment counters
+    (summed over every service and every incarnation of a restarted one), watchdog trips,
+    restarts, and the time the link was down after the first cone arrival."""
+    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    ctrl = [s for s in statuses if s.get("name") == "controller"]
+    return {
+        "faults": aggregate_fault_counts(statuses),
+        "watchdog_trips": sum(int(s.get("watchdog_trips", 0)) for s in ctrl),
+        "restarts": sum(rec.restarts.values()),
+        "restarts_by_service": dict(rec.restarts),
+        "link_outage_s": link_outage_s(series.t, series["in_cone"] > 0.5, series["link_up"] > 0.5),
+        "service_events": list(rec.service_events),
+        "fault_events": [e for s in statuses for e in s.get("fault_events", [])],
+    }
 
 
 def summary_table(doc: dict[str, Any]) -> str:

@@ -19,6 +19,7 @@ from services.modem.service import ModemConfig
 from services.plant.service import PlantConfig
 from services.ship.service import ShipConfig
 from shared.config import ConfigError, from_mapping, load_yaml, require
+from shared.faults import FaultSpec
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     modem: ModemConfig = field(default_factory=ModemConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
-    faults: dict[str, Any] = field(default_factory=dict)
+    faults: FaultSpec = field(default_factory=FaultSpec)  # docs/faults.md
 
     def __post_init__(self) -> None:
         require(0 < self.duration_s <= 86400, "duration_s", "must be in (0, 86400] s")
@@ -72,7 +73,15 @@ class Scenario:
         return replace(self, **changes)
 
 
-BUILTIN = ("nominal", "disturbance")
+BUILTIN = (
+    "nominal",
+    "disturbance",
+    "faults_drop",
+    "faults_latency",
+    "faults_bursts",
+    "faults_restart",
+    "faults_mixed",
+)
 
 
 def builtin_path(name: str) -> Path:

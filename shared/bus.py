@@ -154,6 +154,11 @@ class TopicPublisher:
         self.put_count += 1
         self._bus.counters.published[self.topic.name] += 1
 
+    def resume(self, put_count: int, seq: int) -> None:
+        """Continue a predecessor's numbering (a restarted service rejoining a run)."""
+        self.put_count = put_count
+        self._seq = seq
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 
@@ -183,6 +188,12 @@ class Bus:
         self.status_extra: Callable[[], dict[str, Any]] | None = None
         self.impair: Callable[[TopicPublisher, bytes, float], None] | None = None
         self.flush: Callable[[float], None] | None = None
+        # Set by shared.faults.install_faults: when the fault layer next has a message due,
+        # and its counters for the status answer. ``now_s`` is the time of the step being
+        # run (set by the runtime), the fault layer's send time.
+        self.next_due: Callable[[], float | None] | None = None
+        self.fault_status: Callable[[], dict[str, Any]] | None = None
+        self.now_s: float | None = None
 
     # -- keys ---------------------------------------------------------------------------------
     def key(self, suffix: str) -> str:
@@ -243,6 +254,8 @@ class Bus:
         snap = self.counters.snapshot(self.name)
         if self.status_extra is not None:
             snap.update(self.status_extra())
+        if self.fault_status is not None:
+            snap.update(self.fault_status())
         return snap
 
     def _answer_status(self, query: zenoh.Query) -> None:

@@ -64,6 +64,13 @@ class RuntimeConfig:
     from the harness's first tick" (``start: first_tick``) or "now" (``start: immediately``,
     for services run without the harness, e.g. in containers). ``seed`` seeds the service's
     random generator (each service derives its own stream from it).
+
+    ``start_tick``, ``taken_base``, ``put_base``: set by the launcher for a service restarted
+    in a lockstep run (``docs/faults.md``). It rejoins at tick ``start_tick`` and does not wait
+    for dones of earlier ticks; ``taken_base`` is, per input topic, how many messages were put
+    before it subscribed (what the producers' dones already count); ``put_base`` is, per
+    output topic, the put count and last sequence number of its predecessor, which it
+    continues.
     """
 
     clock: Literal["lockstep", "realtime"] = "lockstep"
@@ -72,10 +79,16 @@ class RuntimeConfig:
     seed: int = 0
     start: Literal["first_tick", "immediately"] = "first_tick"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    start_tick: int = 0
+    taken_base: tuple[tuple[str, int], ...] = ()
+    put_base: tuple[tuple[str, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         require(0 < self.dt_s <= 1.0, "dt_s", "must be in (0, 1] s")
         require(self.seed >= 0, "seed", "must be non-negative")
+        require(self.start_tick >= 0, "start_tick", "must be >= 0")
+        for name, *_ in (*self.taken_base, *self.put_base):
+            require(name in TOPICS, "taken_base/put_base", f"unknown topic {name!r}")
 
 
 class Service(Generic[C]):
@@ -88,6 +101,9 @@ class Service(Generic[C]):
     PREV_TICK: ClassVar[tuple[str, ...]] = ()
     REALTIME_TRIGGER: ClassVar[str | None] = None
     REALTIME_PERIOD_S: ClassVar[float] = 0.05
+    # Realtime, trigger-driven: also step when no trigger came for this long (a watchdog
+    # must see time pass when its input stops).
+    REALTIME_IDLE_S: ClassVar[float | None] = None
     CONFIG: ClassVar[type]
 
     def __init__(self, cfg: C, runtime: RuntimeConfig, out: Outputs) -> None:
@@ -148,6 +164,13 @@ class Runner:
             s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
         }
         self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
+        for name, count in runtime.taken_base:  # a restarted service rejoining (faults.md)
+            if TOPICS[name].id in self._taken:
+                self._taken[TOPICS[name].id] = count
+        for name, count, seq in runtime.put_base:
+            if name in service_cls.OUTPUTS:
+                self.bus.publisher(TOPICS[name]).resume(count, seq)
+        self._last_step_s = 0.0
         self._tick: ClockTick | None = None
         self._stepped = -1
         self._cpu0 = time.process_time()
@@ -226,7 +249,7 @@ class Runner:
         k = tick.tick
         for names, need in ((self.cls.SAME_TICK, k), (self.cls.PREV_TICK, k - 1)):
             for s in names:
-                if need < 0:
+                if need < self.runtime.start_tick:  # before this process joined the run
                     continue
                 done = self._done[s]
                 if done is None or done.tick < need:
@@ -237,6 +260,7 @@ class Runner:
         return True
 
     def _step(self, t_s: float, k: int) -> None:
+        self.bus.now_s = self._last_step_s = t_s  # the fault layer's send time
         try:
             self.service.step(t_s, k)
         except Exception:
@@ -267,6 +291,23 @@ class Runner:
     def _now(self) -> float:
         return time.monotonic() - (self.epoch or 0.0)
 
+    def _realtime_housekeeping(self) -> float:
+        """Realtime: the idle step of a trigger-driven service, and the fault layer's due
+        messages (wall time). Returns how long the main loop may wait for input."""
+        now = self._now()
+        wait = 0.2
+        idle = self.cls.REALTIME_IDLE_S
+        if idle is not None and self.cls.REALTIME_TRIGGER is not None:
+            if now - self._last_step_s >= idle:
+                self._step(now, -1)
+            wait = min(wait, max(self._last_step_s + idle - now, 0.0))
+        if self.bus.flush is not None:
+            self.bus.flush(now)
+            due = self.bus.next_due() if self.bus.next_due is not None else None
+            if due is not None:
+                wait = min(wait, max(due - now, 0.0))
+        return wait
+
     # -- loop ---------------------------------------------------------------------------------
     def run(self) -> None:
         """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller)."""
@@ -293,6 +334,8 @@ class Runner:
                         self.bus.counters.deadline_misses += 1
                         next_due = now + period
                 timeout = min(timeout, max(next_due - self._now(), 0.0))
+            if not lockstep and self.epoch is not None:
+                timeout = min(timeout, self._realtime_housekeeping())
             try:
                 tag, payload = get(timeout=timeout)
             except queue.Empty:

@@ -68,6 +68,7 @@ class ControllerService(Service[ControllerConfig]):
     OUTPUTS = ("thrust",)
     SAME_TICK = ("localizer", "plant", "ship")
     REALTIME_TRIGGER = "fix"
+    REALTIME_IDLE_S = 0.05  # in realtime the watchdog must run when fixes stop coming
     CONFIG: ClassVar[type] = ControllerConfig
 
     def __init__(self, cfg: ControllerConfig, runtime: RuntimeConfig, out: Outputs) -> None:

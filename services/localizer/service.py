@@ -62,6 +62,11 @@ class LocalizerService(Service[LocalizerServiceConfig]):
             if buf.t_s < t_s - self.cfg.max_buffer_age_s:
                 self.counts["stale"] += 1
                 continue
+            # Checked again here: two buffers that came in the same period in the wrong order
+            # both passed on_message (last_seq moves only when a buffer is processed).
+            if buf.seq <= self.last_seq or buf.t_s <= self.last_t_s:
+                self.counts["out_of_order"] += 1
+                continue
             self._process(buf)
 
     def _process(self, buf: AcqBuffer) -> None:
