@@ -8,7 +8,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from hil.launcher import RunError, RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
@@ -40,8 +40,8 @@ METRIC_KEYS = (
 
 def apply_cli(
     sc: Scenario,
-    controller: str | None,
-    clock: str | None,
+    controller: Literal["pd", "mpc"] | None,
+    clock: Literal["lockstep", "realtime"] | None,
     seed: int | None,
     duration: float | None,
 ) -> Scenario:
@@ -256,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
         )
     except ConfigError as exc:
         print(f"hil run: bad scenario: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # a command-line override out of range (__post_init__)
+        print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_out(sc.name)
     try:
