@@ -89,7 +89,7 @@ def request(
     """Send ``req`` to every service's fault control endpoint; their JSON answers."""
     import zenoh
 
-    from shared.bus import BusConfig, zenoh_config
+    from shared.bus import BusConfig, query_json, zenoh_config
 
     cfg = BusConfig(prefix=prefix, vehicle=vehicle, mode="client", connect=(locator,))
     try:
@@ -97,24 +97,12 @@ def request(
     except Exception as exc:  # zenoh raises its own error type when nobody listens
         raise FaultCommandError(f"cannot connect to {locator}: {exc}") from exc
     try:
-        replies = session.get(
+        out = query_json(
+            session,
             control_key(prefix, vehicle, "faults"),
+            timeout_s,
             payload=json.dumps(req).encode(),
-            target=zenoh.QueryTarget.ALL,
-            # Every service answers on the same key: keep all the answers.
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout_s,
         )
-        out = []
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                value = json.loads(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
-            if isinstance(value, dict):
-                out.append(value)
     finally:
         session.close()
     return sorted(out, key=lambda r: str(r.get("service", "")))

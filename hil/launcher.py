@@ -86,7 +86,7 @@ class RunOptions:
     python: str = sys.executable
     service_env: dict[str, str] = field(default_factory=dict)
     on_ready: Callable[[str], None] | None = None
-    # Where the embedded router listens (a lab network adds e.g. "tcp/0.0.0.0:7447").
+    # Where the embedded router listens (a lab network adds the host's own lab address).
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     # Called after the services' status is collected, before anything is stopped.
     before_stop: Callable[[], None] | None = None

@@ -224,7 +224,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=[],
         metavar="LOCATOR",
         help="where the run's router listens (default tcp/127.0.0.1:<free port>), e.g. "
-        "tcp/0.0.0.0:7447 for devices on a lab network",
+        "tcp/<this host's lab address>:7447 for devices on a lab network",
     )
     p.set_defaults(func=run)
 

@@ -291,10 +291,23 @@ class Bus:
         self.session.close()
 
 
-def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[dict[str, Any]]:
-    """Ask ``key`` and return every JSON reply (errors and non-JSON replies are skipped)."""
+def query_json(
+    session: zenoh.Session, key: str, timeout_s: float = 2.0, payload: bytes | None = None
+) -> list[dict[str, Any]]:
+    """Ask every queryable on ``key`` and return all JSON replies.
+
+    Replies are not consolidated (several services may answer on one key); errors and
+    non-JSON replies are skipped.
+    """
     out = []
-    for reply in session.get(key, timeout=timeout_s):
+    replies = session.get(
+        key,
+        payload=payload,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
         if reply.ok is None:
             continue
         try:
