@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import subprocess
 import sys
 import time
@@ -33,15 +32,25 @@ from typing import Any, Literal
 import numpy as np
 
 from hil.launcher import RunError, dump_json
-from hil.results import Series, read_series_csv, yaw_error
+from hil.results import (
+    LAW_COLORS as COLORS,
+)
+from hil.results import (
+    LAW_LABELS,
+    Series,
+    mark_disturbance,
+    panel_bitrate,
+    panel_link_length,
+    panel_pointing,
+    panel_xy,
+    read_series_csv,
+    yaw_error,
+)
 from hil.run_cmd import apply_cli, default_out, execute
 from hil.scenario import Scenario, load_scenario
-from services.modem.core import solve_cone
 
 Law = Literal["pd", "mpc"]
 LAWS: tuple[Law, ...] = ("pd", "mpc")
-LAW_LABELS = {"pd": "PD", "mpc": "Adaptive MPC"}
-COLORS = {"pd": "tab:red", "mpc": "tab:blue"}
 
 # Table IV of the paper: RMSE_x [m], RMSE_y [m], RMSE_theta [rad], t_a [s].
 PAPER_TABLE_IV: dict[str, dict[str, dict[str, float]]] = {
@@ -279,7 +288,6 @@ def plot_compare(out_dir: Path, runs: dict[str, Series], sc: Scenario) -> list[P
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cone = solve_cone(sc.modem.optical)
     case = paper_case(sc)
     first = runs[LAWS[0]]
     tag = f"{sc.name}, seed {sc.seed}"
@@ -292,11 +300,6 @@ def plot_compare(out_dir: Path, runs: dict[str, Series], sc: Scenario) -> list[P
         plt.close(fig)
         paths.append(path)
 
-    def mark_disturbance(a: Any) -> None:
-        td = sc.disturbance_t_s
-        if td is not None:
-            a.axvspan(td, td + sc.plant.disturbances[0].duration_s, color="0.85", lw=0)
-
     fig_no = {name: (n, d) for name, n, d, _ in FIGURES}
     idx = 0 if case == "nominal" else 1
 
@@ -308,7 +311,7 @@ def plot_compare(out_dir: Path, runs: dict[str, Series], sc: Scenario) -> list[P
         ("yaw (rad)", "ship_heading_rad", "auv_psi_rad"),
     )
     for a, (ylabel, ship_key, auv_key) in zip(axes, heads, strict=True):
-        mark_disturbance(a)
+        mark_disturbance(a, sc)
         ship = first[ship_key]
         if ship_key == "ship_heading_rad":
             ship = np.unwrap(ship)
@@ -327,58 +330,25 @@ def plot_compare(out_dir: Path, runs: dict[str, Series], sc: Scenario) -> list[P
 
     # 2-D view (Fig 11b / 14b)
     fig, a = plt.subplots(figsize=(8, 6.5))
-    a.plot(first["ship_x_m"], first["ship_y_m"], "g--", label="ship (receiver)")
-    for law, s in runs.items():
-        a.plot(s["auv_x_m"], s["auv_y_m"], color=COLORS[law], label=f"AUV, {LAW_LABELS[law]}")
-        a.plot(s["auv_x_m"][:1], s["auv_y_m"][:1], "o", color=COLORS[law])
-    a.set_xlabel("x (m)")
-    a.set_ylabel("y (m)")
-    a.axis("equal")
-    a.grid(alpha=0.3)
-    a.legend(loc="best", fontsize=8)
+    panel_xy(a, runs)
     a.set_title(f"2-D view (shape of Fig. {fig_no['xy.png'][idx]}): {tag}")
     save(fig, "xy.png")
 
     # link length d (Fig 12a / 15a)
     fig, a = plt.subplots(figsize=(9, 4.5))
-    mark_disturbance(a)
-    for law, s in runs.items():
-        a.plot(s.t, s["d_m"], color=COLORS[law], label=LAW_LABELS[law])
-    a.axhline(cone.d_c_m, color="k", ls=":", label=f"d_C = {cone.d_c_m:.3f} m")
-    a.axhline(sc.plant.depth_m, color="0.5", ls="--", label=f"d_B = h = {sc.plant.depth_m:g} m")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("d (m)")
-    a.grid(alpha=0.3)
-    a.legend(loc="best", fontsize=8)
+    panel_link_length(a, runs, sc)
     a.set_title(f"length of the optical link (shape of Fig. {fig_no['link_length.png'][idx]})")
     save(fig, "link_length.png")
 
     # log10 bit rate (Fig 12b / 15b)
     fig, a = plt.subplots(figsize=(9, 4.5))
-    mark_disturbance(a)
-    for law, s in runs.items():
-        b = np.where(s["bitrate_bps"] > 0, s["bitrate_bps"], np.nan)
-        a.plot(s.t, np.log10(b), color=COLORS[law], label=LAW_LABELS[law])
-    target = sc.modem.optical.target_bitrate_bps
-    a.axhline(math.log10(target), color="k", ls=":", label=f"{target / 1e6:g} Mbps")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("log10 B (bit/s)")
-    a.grid(alpha=0.3)
-    a.legend(loc="best", fontsize=8)
+    panel_bitrate(a, runs, sc)
     a.set_title(f"bit rate (shape of Fig. {fig_no['bitrate.png'][idx]})")
     save(fig, "bitrate.png")
 
     # pointing error psi (Fig 13 / 16)
     fig, a = plt.subplots(figsize=(9, 4.5))
-    mark_disturbance(a)
-    for law, s in runs.items():
-        a.plot(s.t, np.degrees(s["psi_rad"]), color=COLORS[law], label=LAW_LABELS[law])
-    psi_c = sc.modem.optical.psi_c_deg
-    a.axhline(psi_c, color="k", ls=":", label=f"Ψ_C = {psi_c:g}°")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("ψ (deg)")
-    a.grid(alpha=0.3)
-    a.legend(loc="best", fontsize=8)
+    panel_pointing(a, runs, sc)
     a.set_title(f"receiver pointing error (shape of Fig. {fig_no['pointing.png'][idx]})")
     save(fig, "pointing.png")
     return paths

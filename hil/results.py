@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from hil import metrics as M
+from hil import metrics
 from hil.scenario import Scenario
 from services.modem.core import solve_cone
 from shared.geometry import wrap_angle
@@ -65,7 +65,7 @@ class Series:
 
 def _last_at_or_before(t_grid: Arr, t_src: Arr, values: Arr, fill: float = 0.0) -> Arr:
     """Sample-and-hold ``values`` (given at ``t_src``) onto ``t_grid``."""
-    out = np.full((len(t_grid),) + values.shape[1:], fill, dtype=float)
+    out = np.full((len(t_grid), *values.shape[1:]), fill, dtype=float)
     if len(t_src) == 0:
         return out
     idx = np.searchsorted(t_src, t_grid + 1e-9, side="right") - 1
@@ -162,7 +162,7 @@ def compute_metrics(sc: Scenario, series: Series, messages: dict[str, list[Any]]
     t = series.t
     in_cone = series["in_cone"] > 0.5
     m = sc.metrics
-    rm = M.tracking_rmse(
+    rm = metrics.tracking_rmse(
         t,
         np.column_stack([series["ship_x_m"], series["ship_y_m"], series["ship_heading_rad"]]),
         np.column_stack([series["auv_x_m"], series["auv_y_m"], series["auv_psi_rad"]]),
@@ -174,17 +174,17 @@ def compute_metrics(sc: Scenario, series: Series, messages: dict[str, list[Any]]
     bits = float(series["bits_delivered"][-1]) if len(t) else 0.0
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     return {
-        "t_a_s": M.cone_arrival_time(t, in_cone),
-        "t_b_s": M.established_time(t, in_cone),
-        "restore_s": None if dist_t is None else M.restore_time(t, in_cone, dist_t),
+        "t_a_s": metrics.cone_arrival_time(t, in_cone),
+        "t_b_s": metrics.established_time(t, in_cone),
+        "restore_s": None if dist_t is None else metrics.restore_time(t, in_cone, dist_t),
         "rmse_x_m": rm["x"],
         "rmse_y_m": rm["y"],
         "rmse_theta_rad": rm["theta"],
-        "time_in_cone_frac": M.time_in_cone_fraction(t, in_cone),
+        "time_in_cone_frac": metrics.time_in_cone_fraction(t, in_cone),
         "bits_delivered": bits,
         "mean_bitrate_bps": bits / duration if duration > 0 else 0.0,
         "loc_rmse_m": localization_rmse(messages),
-        "link_up_frac": M.time_in_cone_fraction(t, link_up),
+        "link_up_frac": metrics.time_in_cone_fraction(t, link_up),
     }
 
 
@@ -207,6 +207,76 @@ def read_series_csv(path: Path) -> Series:
     return Series({h: rows[:, i] for i, h in enumerate(header)})
 
 
+LAW_LABELS = {"pd": "PD", "mpc": "Adaptive MPC"}
+LAW_COLORS = {"pd": "tab:red", "mpc": "tab:blue"}
+
+
+def _label(name: str) -> str:
+    return LAW_LABELS.get(name, name)
+
+
+def mark_disturbance(a: Any, sc: Scenario) -> None:
+    """Shade the disturbance impulse(s) of ``sc`` on a time axis."""
+    for imp in sc.plant.disturbances:
+        a.axvspan(imp.t_s, imp.t_s + imp.duration_s, color="0.85", lw=0)
+
+
+def panel_xy(a: Any, runs: dict[str, Series]) -> None:
+    """x-y trajectories of the ship and of each run's AUV (Figs 11b, 14b)."""
+    first = next(iter(runs.values()))
+    a.plot(first["ship_x_m"], first["ship_y_m"], "g--", label="ship (receiver)")
+    for name, s in runs.items():
+        col = LAW_COLORS.get(name)
+        a.plot(s["auv_x_m"], s["auv_y_m"], color=col, label=f"AUV, {_label(name)}")
+        a.plot(s["auv_x_m"][:1], s["auv_y_m"][:1], "o", color=col)
+    a.set_xlabel("x (m)")
+    a.set_ylabel("y (m)")
+    a.axis("equal")
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+
+
+def panel_link_length(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+    """Link length d against the cone's slant height d_C and the depth (Figs 12a, 15a)."""
+    cone = solve_cone(sc.modem.optical)
+    mark_disturbance(a, sc)
+    for name, s in runs.items():
+        a.plot(s.t, s["d_m"], color=LAW_COLORS.get(name), label=_label(name))
+    a.axhline(cone.d_c_m, color="k", ls=":", label=f"d_C = {cone.d_c_m:.3f} m")
+    a.axhline(sc.plant.depth_m, color="0.5", ls="--", label=f"d_B = h = {sc.plant.depth_m:g} m")
+    a.set_xlabel("t (s)")
+    a.set_ylabel("d (m)")
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+
+
+def panel_bitrate(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+    """log10 of the bit rate with the target line (Figs 12b, 15b); 0 bit/s is not drawn."""
+    mark_disturbance(a, sc)
+    for name, s in runs.items():
+        b = np.where(s["bitrate_bps"] > 0, s["bitrate_bps"], np.nan)
+        a.plot(s.t, np.log10(b), color=LAW_COLORS.get(name), label=_label(name))
+    target = sc.modem.optical.target_bitrate_bps
+    a.axhline(math.log10(target), color="k", ls=":", label=f"{target / 1e6:g} Mbps")
+    a.set_xlabel("t (s)")
+    a.set_ylabel("log10 B (bit/s)")
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+
+
+def panel_pointing(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+    """Receiver pointing error psi against the field of view Psi_C (Figs 13, 16)."""
+    mark_disturbance(a, sc)
+    for name, s in runs.items():
+        a.plot(s.t, np.degrees(s["psi_rad"]), color=LAW_COLORS.get(name), label=_label(name))
+    psi_c = sc.modem.optical.psi_c_deg
+    a.axhline(psi_c, color="k", ls=":", label=f"Ψ_C = {psi_c:g}°")
+    a.set_xlabel("t (s)")
+    a.set_ylabel("ψ (deg)")
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+
+
 def plot_runs(path: Path, runs: dict[str, Series], sc: Scenario, title: str = "") -> None:
     """Figure in the shape of the paper's Figs 11-13 (one colour per run in ``runs``).
 
@@ -218,47 +288,15 @@ def plot_runs(path: Path, runs: dict[str, Series], sc: Scenario, title: str = ""
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cone = solve_cone(sc.modem.optical)
     fig, ax = plt.subplots(2, 2, figsize=(11, 8.5))
-    colors = {"pd": "tab:red", "mpc": "tab:blue"}
-    first = next(iter(runs.values()))
-    a = ax[0, 0]
-    a.plot(first["ship_x_m"], first["ship_y_m"], "g--", label="ship (receiver)")
-    for name, s in runs.items():
-        col = colors.get(name)
-        a.plot(s["auv_x_m"], s["auv_y_m"], color=col, label=f"AUV {name}")
-        a.plot(s["auv_x_m"][:1], s["auv_y_m"][:1], "o", color=col)
-    a.set_xlabel("x (m)")
-    a.set_ylabel("y (m)")
-    a.set_title("trajectories (x-y)")
-    a.axis("equal")
-    a.legend(loc="best", fontsize=8)
-    a = ax[0, 1]
-    for name, s in runs.items():
-        a.plot(s.t, s["d_m"], color=colors.get(name), label=name)
-    a.axhline(cone.d_c_m, color="k", ls=":", label=f"d_C = {cone.d_c_m:.3f} m")
-    a.axhline(sc.plant.depth_m, color="0.6", ls="--", label=f"d_B = h = {sc.plant.depth_m} m")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("d (m)")
-    a.set_title("link length")
-    a.legend(loc="best", fontsize=8)
-    a = ax[1, 0]
-    for name, s in runs.items():
-        b = np.where(s["bitrate_bps"] > 0, s["bitrate_bps"], np.nan)
-        a.plot(s.t, np.log10(b), color=colors.get(name), label=name)
-    a.axhline(math.log10(sc.modem.optical.target_bitrate_bps), color="k", ls=":", label="10 Mbps")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("log10 B (bit/s)")
-    a.set_title("bit rate")
-    a.legend(loc="best", fontsize=8)
-    a = ax[1, 1]
-    for name, s in runs.items():
-        a.plot(s.t, np.degrees(s["psi_rad"]), color=colors.get(name), label=name)
-    a.axhline(sc.modem.optical.psi_c_deg, color="k", ls=":", label="Psi_C")
-    a.set_xlabel("t (s)")
-    a.set_ylabel("psi (deg)")
-    a.set_title("receiver pointing error")
-    a.legend(loc="best", fontsize=8)
+    panel_xy(ax[0, 0], runs)
+    ax[0, 0].set_title("trajectories (x-y)")
+    panel_link_length(ax[0, 1], runs, sc)
+    ax[0, 1].set_title("link length")
+    panel_bitrate(ax[1, 0], runs, sc)
+    ax[1, 0].set_title("bit rate")
+    panel_pointing(ax[1, 1], runs, sc)
+    ax[1, 1].set_title("receiver pointing error")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
