@@ -144,7 +144,7 @@ class TopicPublisher:
     def publish(self, msg: Message) -> Message:
         """Stamp ``msg`` with the next sequence number and send it (through any impairment)."""
         self._seq += 1
-        stamped = msg.replace(seq=self._seq)
+        stamped = msg.with_seq(self._seq)
         self._bus.send(self, stamped.encode(), stamped.t_s)
         return stamped
 

@@ -43,6 +43,11 @@ def wrap_angle(a: npt.ArrayLike) -> FloatArray | float:
         ``float64`` array of the input's shape (a 0-d array stays a 0-d array), each value
         in (-pi, pi]. ``pi`` maps to ``pi`` and ``-pi`` to ``pi``.
     """
+    if type(a) is float:  # the common scalar case, in plain floats: the same operations
+        if -math.pi < a <= math.pi:
+            return a
+        w0 = math.pi - (math.pi - a) % _TWO_PI  # Python's float % is numpy's floor mod
+        return math.pi if w0 <= -math.pi else w0
     arr = np.asarray(a, dtype=np.float64)
     # pi - mod(pi - a, 2 pi) lands in (-pi, pi] because mod returns [0, 2 pi).
     w = math.pi - np.mod(math.pi - arr, _TWO_PI)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -81,6 +82,15 @@ class Message:
     def replace(self: M, **changes: Any) -> M:
         """Copy with some fields changed (e.g. ``seq`` set by the publisher)."""
         return dataclasses.replace(self, **changes)
+
+    def with_seq(self: M, seq: int) -> M:
+        """Copy with ``seq`` set: ``replace(seq=seq)`` for the publisher's hot path, without
+        re-running ``__init__`` on every field (a quarter of the cost; values are shared, as
+        with ``replace``)."""
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.__dict__["seq"] = seq
+        return new
 
 
 def _finite(name: str, value: float) -> None:
@@ -548,6 +558,12 @@ def peek_type(payload: bytes | bytearray | memoryview) -> int:
     return int(payload[3])
 
 
+@functools.cache
+def _dtype(spec: str) -> np.dtype[Any]:
+    """``np.dtype(spec)``, built once per spec."""
+    return np.dtype(spec)
+
+
 def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
     """Parse and validate one message.
 
@@ -595,11 +611,12 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         shape = tuple(kwargs[s] if isinstance(s, str) else s for s in shape_spec)
         if isinstance(shape_spec[0], str) and kwargs[shape_spec[0]] > MAX_TRACK:
             raise DecodeError(f"{shape_spec[0]}={kwargs[shape_spec[0]]} exceeds {MAX_TRACK}")
-        dt = np.dtype(dtype)
-        size = int(np.prod(shape)) * dt.itemsize
+        dt = _dtype(dtype)
+        count = math.prod(shape)  # not np.prod: that cost half of decoding a Done
+        size = count * dt.itemsize
         if n < offset + size:
             raise DecodeError(f"truncated: array {name} needs {size} bytes at offset {offset}")
-        arr = np.frombuffer(buf, dtype=dt, count=int(np.prod(shape)), offset=offset).reshape(shape)
+        arr = np.frombuffer(buf, dtype=dt, count=count, offset=offset).reshape(shape)
         if dt.kind == "f" and not np.isfinite(arr).all():
             raise DecodeError(f"array {name} contains non-finite values")
         kwargs[name] = arr

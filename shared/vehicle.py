@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -334,6 +335,55 @@ def _rk4_tuple(
     )
 
 
+def rk4_stepper(p: VehicleParams) -> Callable[[_Vec, float, float, float, float], _Vec]:
+    """:func:`rk4_step` on plain floats for inner loops: ``step(x, t1, t2, t3, h) -> x``.
+
+    ``x`` is the 6-tuple state, ``t1, t2, t3`` the total input (tau + tau_w) and ``h`` the
+    step. The same operations in the same order as :func:`rk4_step` (so the same bits), with
+    the parameters bound once instead of looked up on every derivative, and no array
+    conversion or checks: the plant runs ten of these every control period.
+    """
+    m11, m22, m33 = p.m11_kg, p.m22_kg, p.m33_kgm2
+    m22_neg, m22_m11 = -p.m22_kg, p.m22_kg - p.m11_kg
+    d11l, d11q, d22l, d22q = p.d11_lin, p.d11_quad, p.d22_lin, p.d22_quad
+    d33l, d33q = p.d33_lin, p.d33_quad
+    cos, sin = math.cos, math.sin
+
+    def deriv(psi: float, u: float, v: float, r: float, t1: float, t2: float, t3: float) -> _Vec:
+        c = cos(psi)
+        s = sin(psi)
+        # eq (11) as in _nu_dot_scalar, eq (12) with R(psi) from eq (13).
+        du = (t1 - m22_neg * v * r - (d11l + d11q * abs(u)) * u) / m11
+        dv = (t2 - m11 * u * r - (d22l + d22q * abs(v)) * v) / m22
+        dr = (t3 - m22_m11 * u * v - (d33l + d33q * abs(r)) * r) / m33
+        return (c * u - s * v, s * u + c * v, r, du, dv, dr)
+
+    def step(x: _Vec, t1: float, t2: float, t3: float, h: float) -> _Vec:
+        x0, x1, x2, x3, x4, x5 = x
+        hh = 0.5 * h
+        a0, a1, a2, a3, a4, a5 = deriv(x2, x3, x4, x5, t1, t2, t3)
+        b0, b1, b2, b3, b4, b5 = deriv(
+            x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5, t1, t2, t3
+        )
+        c0, c1, c2, c3, c4, c5 = deriv(
+            x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5, t1, t2, t3
+        )
+        d0, d1, d2, d3, d4, d5 = deriv(
+            x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5, t1, t2, t3
+        )
+        h6 = h / 6.0
+        return (
+            x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+            x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+            x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+            x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+            x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+            x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5),
+        )
+
+    return step
+
+
 def _check_dt(dt_s: float) -> float:
     dt = float(dt_s)
     if not (math.isfinite(dt) and dt > 0.0):
@@ -441,5 +491,6 @@ __all__ = [
     "mass_matrix",
     "nu_dot",
     "rk4_step",
+    "rk4_stepper",
     "state_derivative",
 ]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
@@ -58,8 +57,9 @@ class AcquisitionService(Service[AcquisitionConfig]):
 
     def __init__(self, cfg: AcquisitionConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
-        self.ship_rows: deque[np.ndarray] = deque()
-        self.auv_rows: deque[np.ndarray] = deque()
+        # Track history, rows [t_s, ...] strictly increasing in time (last _HISTORY_S seconds).
+        self.ship_rows: np.ndarray = np.zeros((0, 3))
+        self.auv_rows: np.ndarray = np.zeros((0, 4))
         self.depth_m: float | None = None
         self.beacon: BeaconParams | None = None
         self.rng = np.random.default_rng([runtime.seed, 3])
@@ -74,20 +74,26 @@ class AcquisitionService(Service[AcquisitionConfig]):
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, ShipState):
-            self._append(self.ship_rows, msg.track, msg.t_s)
+            self.ship_rows = self._append(self.ship_rows, msg.track, msg.t_s)
         elif isinstance(msg, AuvState):
-            self._append(self.auv_rows, msg.track[:, :4], msg.t_s)
+            self.auv_rows = self._append(self.auv_rows, msg.track[:, :4], msg.t_s)
             self.depth_m = msg.depth_m
         elif isinstance(msg, BeaconMsg):
             self.beacon = BeaconParams(msg.freq_hz, msg.amplitude, msg.phase0_rad)
 
     @staticmethod
-    def _append(rows: deque[np.ndarray], track: np.ndarray, t_s: float) -> None:
-        for row in track:
-            if not rows or row[0] > rows[-1][0]:
-                rows.append(np.array(row))
-        while rows and rows[0][0] < t_s - _HISTORY_S:
-            rows.popleft()
+    def _append(rows: np.ndarray, track: np.ndarray, t_s: float) -> np.ndarray:
+        """``rows`` with the rows of ``track`` that are newer than every row before them (in
+        order), less the rows older than ``t_s - _HISTORY_S``; a new array (inputs untouched).
+
+        Array form of appending row by row when newer than the last kept row: a row is newer
+        than the last kept one exactly when it is newer than the running maximum of the times
+        before it (a row that was not kept is not newer than that maximum)."""
+        t = track[:, 0]
+        last = rows[-1, 0] if len(rows) else -math.inf
+        before = np.maximum.accumulate(np.concatenate(([last], t)))[:-1]
+        out = np.concatenate((rows, track[t > before]))
+        return out[np.searchsorted(out[:, 0], t_s - _HISTORY_S, side="left") :]
 
     def step(self, t_s: float, k: int) -> None:
         # Windows tile time: [t0, t0 + T) then [t0 + T, ...), whatever the timer's jitter.
@@ -113,8 +119,8 @@ class AcquisitionService(Service[AcquisitionConfig]):
         else:
             buf = synthesize_buffer(
                 t0,
-                np.array(self.ship_rows),
-                np.array(self.auv_rows),
+                self.ship_rows,
+                self.auv_rows,
                 self.depth_m,
                 self.beacon,
                 self.cfg.channel,

@@ -22,6 +22,7 @@ Pure: no I/O, inputs never modified, no NaN in any output.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -327,6 +328,59 @@ def _refine_spherical(
     return ex, ey, False
 
 
+@functools.lru_cache(maxsize=32)
+def _search_bins(
+    n: int, fs_hz: float, expected_freq_hz: float | None, freq_search_hz: float
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Bin frequencies of an n-point rfft and the bins searched for the peak (read-only).
+
+    Cached: they depend only on the buffer length and the configuration, and building the
+    masks cost a third of the rest of :func:`localize`.
+    """
+    n_bins = n // 2 + 1
+    df = fs_hz / n
+    freqs = np.asarray(np.arange(n_bins) * df, dtype=np.float64)
+    search = np.ones(n_bins, dtype=bool)
+    search[0] = False  # DC carries no usable phase
+    if expected_freq_hz is not None:
+        search &= np.abs(freqs - expected_freq_hz) <= freq_search_hz + 1e-9 * df
+        if not np.any(search):  # band narrower than a bin: take the nearest bin
+            search[int(np.clip(round(expected_freq_hz / df), 1, n_bins - 1))] = True
+    idx = np.flatnonzero(search)
+    freqs.setflags(write=False)
+    idx.setflags(write=False)
+    return freqs, idx
+
+
+@functools.lru_cache(maxsize=64)
+def _noise_bins(n: int, k: int) -> NDArray[np.intp]:
+    """Bins of an n-point rfft outside the peak k +-2, DC and Nyquist (read-only, cached)."""
+    n_bins = n // 2 + 1
+    idx = np.arange(n_bins)
+    noise_bins = (np.abs(idx - k) > 2) & (idx > 0)
+    if n % 2 == 0:
+        noise_bins &= idx < n_bins - 1
+    if np.count_nonzero(noise_bins) < 4:
+        noise_bins = idx != k
+    out = np.flatnonzero(noise_bins)
+    out.setflags(write=False)
+    return out
+
+
+def _row_median(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.median(a, axis=1)`` for finite ``a``, bit for bit, at a third of its cost.
+
+    The same selection (``np.partition`` at the middle index or indices) and the same mean
+    of the two middle values for an even count, without np.median's generic machinery.
+    """
+    m = a.shape[1]
+    h = m // 2
+    if m % 2:
+        return np.partition(a, h, axis=1)[:, h]
+    part = np.partition(a, (h - 1, h), axis=1)
+    return (part[:, h - 1] + part[:, h]) / 2.0
+
+
 def localize(
     samples: NDArray[np.floating] | NDArray[np.integer],
     depth_m: float,
@@ -389,7 +443,9 @@ def localize(
         raise ValueError(f"samples: must have shape (4, N >= 8), got {x_in.shape}")
     if not (math.isfinite(gain) and gain > 0.0):
         return _invalid(FixReason.NONFINITE_INPUT)
-    x = x_in.astype(np.float64) / gain  # a new array: the input is never touched
+    x = x_in.astype(np.float64)  # a new array: the input is never touched
+    if gain != 1.0:
+        x /= gain
     if not (np.all(np.isfinite(x)) and math.isfinite(depth_m)):
         return _invalid(FixReason.NONFINITE_INPUT)
     if depth_m <= 0.0:
@@ -402,27 +458,13 @@ def localize(
     if not np.all(np.isfinite(power)):  # finite but astronomically large samples
         return _invalid(FixReason.NONFINITE_INPUT)
     n_bins = power.shape[1]
-    df = cfg.fs_hz / n
-    freqs = np.arange(n_bins) * df
-
-    search = np.ones(n_bins, dtype=bool)
-    search[0] = False  # DC carries no usable phase
-    if cfg.expected_freq_hz is not None:
-        search &= np.abs(freqs - cfg.expected_freq_hz) <= cfg.freq_search_hz + 1e-9 * df
-        if not np.any(search):  # band narrower than a bin: take the nearest bin
-            search[int(np.clip(round(cfg.expected_freq_hz / df), 1, n_bins - 1))] = True
+    freqs, search_idx = _search_bins(n, cfg.fs_hz, cfg.expected_freq_hz, cfg.freq_search_hz)
     total = power.sum(axis=0)
-    k = int(np.flatnonzero(search)[np.argmax(total[search])])
+    k = int(search_idx[np.argmax(total[search_idx])])
     f_peak = float(freqs[k])
 
     # SNR per channel (see docstring)
-    idx = np.arange(n_bins)
-    noise_bins = (np.abs(idx - k) > 2) & (idx > 0)
-    if n % 2 == 0:
-        noise_bins &= idx < n_bins - 1
-    if np.count_nonzero(noise_bins) < 4:
-        noise_bins = idx != k
-    p_noise = np.median(power[:, noise_bins], axis=1) / math.log(2.0)
+    p_noise = _row_median(power[:, _noise_bins(n, k)]) / math.log(2.0)
     sig_bins = slice(max(k - 1, 1), min(k + 2, n_bins))
     n_sig = sig_bins.stop - sig_bins.start
     p_sig = power[:, sig_bins].sum(axis=1) - n_sig * p_noise

@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
@@ -245,14 +244,21 @@ class RelativeKalman:
     def _matrices(self, dt_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         F = np.eye(4)
         F[0, 2] = F[1, 3] = dt_s
-        Q = Q_discrete_white_noise(
-            dim=2,
-            dt=abs(dt_s),
-            var=self._cfg.accel_std_mps2**2,
-            block_size=2,
-            order_by_dim=False,
+        # Q_discrete_white_noise(dim=2, dt=|dt_s|, var, block_size=2, order_by_dim=False),
+        # entry for entry (the same products in the same order), without its 4x4 assembly
+        # loop, which cost as much as the filter update itself.
+        dt = abs(dt_s)
+        var = self._cfg.accel_std_mps2**2
+        q11, q12, q22 = (0.25 * dt**4) * var, (0.5 * dt**3) * var, (dt**2) * var
+        Q = np.array(
+            [
+                [q11, 0.0, q12, 0.0],
+                [0.0, q11, 0.0, q12],
+                [q12, 0.0, q22, 0.0],
+                [0.0, q12, 0.0, q22],
+            ]
         )
-        return F, np.asarray(Q, dtype=np.float64)
+        return F, Q
 
     def _floor_r(self, R: NDArray[np.float64]) -> NDArray[np.float64]:
         w, v = np.linalg.eigh(0.5 * (R + R.T))

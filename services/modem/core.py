@@ -697,14 +697,26 @@ def link_budget(
     auv = np.asarray(auv_xy, dtype=float)
     if ship.shape != (2,) or auv.shape != (2,):
         raise ValueError("ship_xy, auv_xy: must have shape (2,)")
-    a = link_budget_arrays(ship, auv, float(depth_m), cfg)
+    h = float(depth_m)
+    if h <= 0.0:
+        raise ValueError("depth_m: must be > 0 m")
+    # The same operations as link_budget_arrays on 0-d values (so the same bits), without its
+    # broadcasting copies: this runs every control period in the modem.
+    delta = auv - ship
+    dx, dy = delta[0], delta[1]
+    r = np.hypot(dx, dy)
+    d = np.hypot(r, h)
+    psi = np.arctan2(r, h)
+    p_r = received_power_w(d, psi, cfg)
+    b = bitrate_bps(p_r, cfg, psi)
+    b_f = float(b)
     return LinkState(
-        d_m=float(a.d_m),
-        psi_rad=float(a.psi_rad),
-        p_r_w=float(a.p_r_w),
-        bitrate_bps=float(a.bitrate_bps),
-        in_cone=bool(a.in_cone),
-        link_up=bool(a.link_up),
+        d_m=float(d),
+        psi_rad=float(psi),
+        p_r_w=float(p_r),
+        bitrate_bps=b_f,
+        in_cone=bool(solve_cone(cfg).contains(dx, dy, h)),
+        link_up=bool(b_f >= cfg.target_bitrate_bps),
     )
 
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
-from services.modem.core import OpticalLinkConfig, link_budget
+from services.modem.core import OpticalLinkConfig, link_budget, resolved_background_radiance
 from shared.config import require
 from shared.protocol import AuvState, DataChunk, LinkStatus, Message, ShipState
 from shared.runtime import Outputs, RuntimeConfig, Service
@@ -40,6 +40,11 @@ class ModemService(Service[ModemConfig]):
 
     def __init__(self, cfg: ModemConfig, runtime: RuntimeConfig, out: Outputs) -> None:
         super().__init__(cfg, runtime, out)
+        # L_bg resolved once: with it left to None every link budget re-ran the calibration's
+        # cache lookup (a config copy and its validation), a third of the modem's step.
+        self.optical = replace(
+            cfg.optical, background_radiance=resolved_background_radiance(cfg.optical)
+        )
         self.ship: ShipState | None = None
         self.auv: AuvState | None = None
         self.t_prev_s: float | None = None
@@ -66,7 +71,7 @@ class ModemService(Service[ModemConfig]):
         ship, auv = self.ship, self.auv
         if ship is None or auv is None:
             return
-        link = link_budget((ship.x_m, ship.y_m), (auv.x_m, auv.y_m), auv.depth_m, self.cfg.optical)
+        link = link_budget((ship.x_m, ship.y_m), (auv.x_m, auv.y_m), auv.depth_m, self.optical)
         dt = 0.0 if self.t_prev_s is None else max(t_s - self.t_prev_s, 0.0)
         self.t_prev_s = t_s
         # Bits delivered over the period that ends now, at the rate seen at its end.

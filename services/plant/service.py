@@ -12,7 +12,7 @@ from shared.config import require
 from shared.geometry import wrap_angle
 from shared.protocol import AuvState, Message, NavSensors, ThrustCommand
 from shared.runtime import Outputs, RuntimeConfig, Service
-from shared.vehicle import VehicleParams, rk4_step
+from shared.vehicle import VehicleParams, rk4_stepper
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,9 @@ class PlantService(Service[PlantConfig]):
         self.t_s = 0.0
         self.n_steps = 0
         self.tau = np.zeros(3)
-        self.track: list[np.ndarray] = [np.concatenate([[0.0], self.x])]
+        # Rows [t_s, *x] of the sub-steps since the last publication, as plain tuples.
+        self.track: list[tuple[float, ...]] = [(0.0, *self.x.tolist())]
+        self._rk4 = rk4_stepper(self.params)
         self.next_publish_s = 0.0
         self.rng = np.random.default_rng([runtime.seed, 2])
         self.commands = 0
@@ -118,12 +120,23 @@ class PlantService(Service[PlantConfig]):
         cfg = self.cfg
         # Integer step count from the start: no drift of the 5 ms grid over long runs.
         target = int(math.floor(t_s / cfg.dt_s + 1e-9))
-        while self.n_steps < target:
-            tau_w = disturbance_at(self.t_s, cfg.disturbances)
-            self.x = rk4_step(self.x, self.tau, cfg.dt_s, self.params, tau_w)
-            self.n_steps += 1
-            self.t_s = self.n_steps * cfg.dt_s
-            self.track.append(np.concatenate([[self.t_s], self.x]))
+        if self.n_steps < target:
+            # rk4_step on plain floats (rk4_stepper: the same bits, a seventh of the cost).
+            x = tuple(self.x.tolist())
+            tau = self.tau.tolist()
+            rk4, h, track = self._rk4, cfg.dt_s, self.track
+            while self.n_steps < target:
+                t1, t2, t3 = tau
+                if cfg.disturbances:
+                    w = disturbance_at(self.t_s, cfg.disturbances).tolist()
+                    t1, t2, t3 = t1 + w[0], t2 + w[1], t3 + w[2]
+                else:  # tau + zeros(3), as rk4_step(..., tau_w=zeros) adds it
+                    t1, t2, t3 = t1 + 0.0, t2 + 0.0, t3 + 0.0
+                x = rk4(x, t1, t2, t3, h)
+                self.n_steps += 1
+                self.t_s = self.n_steps * h
+                track.append((self.t_s, *x))
+            self.x = np.array(x)
         if self.t_s >= self.next_publish_s - 1e-9:
             self._publish()
             self.next_publish_s += cfg.publish_period_s

@@ -200,6 +200,8 @@ class BezierPath:
         if not np.all(np.isfinite(t)):
             raise ValueError("t_s: must be finite")
         n = t.shape[0]
+        if n and self._degree > 0 and t.min() >= 0.0 and t.max() <= self._duration_s:
+            return self._states_inside(t)
         out = np.zeros((n, len(KINEMATICS_FIELDS)))
         before = t < 0.0
         after = t > self._duration_s
@@ -233,6 +235,32 @@ class BezierPath:
         out[inside, 3:5] = vel
         out[inside, 5] = speed
         out[inside, 6] = yaw_rate
+        return out
+
+    def _states_inside(self, t: FloatArray) -> FloatArray:
+        """:meth:`states` when every time is in ``[0, duration_s]`` (the service's case, every
+        period): the same operations on all rows, without the masked assignments that cost
+        half of the general path."""
+        pos = self._pos(t)
+        vel = self._derivs[0](t)
+        acc = self._derivs[1](t) if self._degree >= 2 else np.zeros_like(vel)
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        heading = np.arctan2(vel[:, 1], vel[:, 0])
+        cross = vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]
+        moving = speed > _SPEED_EPS_MPS
+        if moving.all():
+            yaw_rate = cross / speed**2
+        else:
+            yaw_rate = np.zeros_like(speed)
+            yaw_rate[moving] = cross[moving] / speed[moving] ** 2
+            for j in np.flatnonzero(~moving):
+                heading[j] = self._limit_heading(float(t[j]), from_left=bool(t[j] > 0.0))
+        out = np.empty((t.shape[0], len(KINEMATICS_FIELDS)))
+        out[:, 0:2] = pos
+        out[:, 2] = wrap_angle(heading)
+        out[:, 3:5] = vel
+        out[:, 5] = speed
+        out[:, 6] = yaw_rate
         return out
 
     def state(self, t_s: float) -> ShipKinematics:
