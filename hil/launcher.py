@@ -197,14 +197,51 @@ class Launcher:
     def _service_config(self, name: str) -> Any:
         return getattr(self.sc, name)
 
+    def _service_bus(self, locator: str) -> BusConfig:
+        """Services are Zenoh peers: they reach the router, learn of each other from it and
+        connect to each other directly, so data goes one hop. (As clients every message went
+        through the router: twice the latency, and ~130 us of the launcher's CPU per message
+        forwarded; docs/performance.md.) Each listens on a free loopback port."""
+        return BusConfig(
+            prefix=self.opts.prefix,
+            vehicle=self.opts.vehicle,
+            mode="peer",
+            connect=(locator,),
+            listen=("tcp/127.0.0.1:0",),
+        )
+
+    def _wait_mesh(self, timeout_s: float = 5.0) -> None:
+        """Wait until every spawned service has a direct link to every other one.
+
+        Until a pair is linked the router brokers its messages, and a sample sent through the
+        router just before the link comes up could arrive after one sent on the link: lockstep
+        needs each topic in order. After ``timeout_s`` the run goes on (the router still
+        delivers everything) with a warning."""
+        assert self.bus is not None
+        names = [n for n in SERVICES if n in self.procs]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st: dict[str, dict[str, Any]] = {}
+            for name in names:
+                key = status_key(self.opts.prefix, self.opts.vehicle, name)
+                for reply in query_json(self.bus.session, key, 1.0):
+                    st[name] = reply
+            zids = {n: s.get("zid") for n, s in st.items()}
+            if len(zids) == len(names) and all(
+                {zids[o] for o in names if o != n} <= set(st[n].get("peers", ())) for n in names
+            ):
+                return
+            if time.monotonic() > deadline:
+                log.warning("services not all linked to each other after %.0f s", timeout_s)
+                return
+            time.sleep(0.02)
+
     def _spawn(self, locator: str, epoch: float) -> None:
         cfg_dir = self.opts.out_dir / "config"
         log_dir = self.opts.out_dir / "logs"
         cfg_dir.mkdir(parents=True, exist_ok=True)
         log_dir.mkdir(parents=True, exist_ok=True)
-        bus = BusConfig(
-            prefix=self.opts.prefix, vehicle=self.opts.vehicle, mode="client", connect=(locator,)
-        )
+        bus = self._service_bus(locator)
         for name in SERVICES:
             runtime = RuntimeConfig(
                 clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
@@ -485,12 +522,7 @@ class Launcher:
         )
         n_restart = self.supervisor.restarts[name] + 1
         path = self.opts.out_dir / "config" / f"{name}.restart{n_restart}.json"
-        bus = BusConfig(
-            prefix=self.opts.prefix,
-            vehicle=self.opts.vehicle,
-            mode="client",
-            connect=(self.locator,),
-        )
+        bus = self._service_bus(self.locator)
         write_service_config(
             path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
         )
@@ -578,6 +610,7 @@ class Launcher:
                 )
             )
             self._wait_alive()
+            self._wait_mesh()
             if self.opts.on_ready is not None:
                 self.opts.on_ready(locator)
             n_ticks = int(round(self.sc.duration_s / self.sc.dt_s))

@@ -60,6 +60,17 @@ class BusConfig:
             require("/" in ep, "endpoints", f"{ep!r} is not a locator like tcp/127.0.0.1:7447")
 
 
+ZENOH_RUNTIME_DEFAULT = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+    "acc: (handover: app), net: (handover: app))"
+)
+"""Zenoh's async runtimes folded onto one worker thread (``ZENOH_RUNTIME``, read when the
+process opens its first session). Zenoh's default spreads one received message over several
+threads (two rx workers waking each other, an accept runtime); each wake-up costs tens of us
+of CPU on the small VMs this runs on, and one thread cut the CPU a received message costs
+from ~130 to ~75 us (docs/performance.md). Set ``ZENOH_RUNTIME`` to override."""
+
+
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """A zenoh.Config that never scouts by multicast and uses only the given endpoints."""
     c = zenoh.Config()
@@ -179,6 +190,9 @@ class Bus:
         self.name = name
         self.counters = Counters()
         self.inbox: Inbox = queue.SimpleQueue()
+        # Only effective before this process's first session; inherited by the services the
+        # launcher starts. The environment wins.
+        os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
         self.session = zenoh.open(zenoh_config(cfg))
         self._publishers: dict[str, TopicPublisher] = {}
         self._raw_publishers: dict[str, zenoh.Publisher] = {}
@@ -252,6 +266,9 @@ class Bus:
 
     def status(self) -> dict[str, Any]:
         snap = self.counters.snapshot(self.name)
+        info = self.session.info  # who this session is and which peers it has direct links to
+        snap["zid"] = str(info.zid())
+        snap["peers"] = sorted(str(z) for z in info.peers_zid())
         if self.status_extra is not None:
             snap.update(self.status_extra())
         if self.fault_status is not None:
