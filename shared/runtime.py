@@ -30,6 +30,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,19 @@ log = logging.getLogger(__name__)
 C = TypeVar("C")
 _TICK_TAG = "\x00tick"
 _DONE_TAG = "\x00done:"
+
+
+TRACE_ENV = "HIL_TRACE"
+TRACE_LEN = 4096
+
+
+def new_trace() -> deque[tuple[float, int]] | None:
+    """A bounded record of ``(time.monotonic(), sequence number)`` pairs when the environment
+    variable ``HIL_TRACE`` is set, else None. The acquisition (buffers published) and the
+    plant (commands received, by ``fix_seq``) keep one and answer it in their status, so that
+    ``hil bench`` can measure the sense-to-actuate latency (the monotonic clock is system-wide).
+    """
+    return deque(maxlen=TRACE_LEN) if os.environ.get(TRACE_ENV) else None
 
 
 @dataclass(frozen=True)
@@ -121,6 +135,12 @@ class Service(Generic[C]):
         """Service-specific counters added to the status answer."""
         return {}
 
+    @classmethod
+    def takes_tick_from_dones(cls, clock: str) -> bool:
+        """True when, under ``clock``, this service does not subscribe to ``clock/tick`` but
+        takes tick k from its same-tick upstreams' done(k) (lockstep, SAME_TICK not empty)."""
+        return clock == "lockstep" and bool(cls.SAME_TICK)
+
 
 class Outputs:
     """The publishers of a service, by topic name; only declared outputs can be published."""
@@ -183,7 +203,13 @@ class Runner:
         self.epoch: float | None = runtime.epoch_monotonic or None
         if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
             self.epoch = time.monotonic()
-        self.bus.subscribe(TOPICS["tick"].key(prefix, vehicle), _TICK_TAG)
+        # In lockstep a service with same-tick upstreams takes tick k from their done(k) (which
+        # cannot exist before the harness issued k), so it does not need the tick itself: four
+        # of the six services skip a message per tick, and the tick's fan-out no longer wakes
+        # them while ship and plant, the first to step, need the CPU (docs/performance.md).
+        self._tick_from_dones = service_cls.takes_tick_from_dones(runtime.clock)
+        if not self._tick_from_dones:
+            self.bus.subscribe(TOPICS["tick"].key(prefix, vehicle), _TICK_TAG)
         if runtime.clock == "lockstep":
             for s in self._done:
                 self.bus.subscribe(done_key(prefix, vehicle, s), _DONE_TAG + s)
@@ -224,6 +250,8 @@ class Runner:
             prev = self._done[who]
             if prev is None or done.tick > prev.tick:
                 self._done[who] = done
+                if self._tick_from_dones:
+                    self._tick_from_upstream()
             return
         self._taken[TOPICS[tag].id] += 1
         try:
@@ -241,6 +269,18 @@ class Runner:
         if self.runtime.clock == "realtime" and tag == self.cls.REALTIME_TRIGGER:
             if self.epoch is not None:
                 self._step(self._now(), -1)
+
+    def _tick_from_upstream(self) -> None:
+        """Tick k (and t_k) once every same-tick upstream has announced done(k)."""
+        first: Done | None = None
+        for s in self.cls.SAME_TICK:
+            d = self._done[s]
+            if d is None:
+                return
+            if first is None or d.tick < first.tick:
+                first = d
+        if first is not None and (self._tick is None or first.tick > self._tick.tick):
+            self._tick = ClockTick(seq=0, t_s=first.t_s, tick=first.tick, dt_s=self.runtime.dt_s)
 
     def _ready(self) -> bool:
         tick = self._tick

@@ -96,8 +96,9 @@ def _keys(name: str, vehicle: str) -> tuple[dict[str, type[Message]], dict[str, 
     for topic in cls.INPUTS:
         k = TOPICS[topic].key(PREFIX, vehicle)
         keys[k], tags[k] = TOPICS[topic].message, topic
-    k = TOPICS["tick"].key(PREFIX, vehicle)
-    keys[k], tags[k] = ClockTick, "tick"
+    if not cls.takes_tick_from_dones("lockstep"):  # the others do not subscribe to the tick
+        k = TOPICS["tick"].key(PREFIX, vehicle)
+        keys[k], tags[k] = ClockTick, "tick"
     for up in (*cls.SAME_TICK, *cls.PREV_TICK):
         k = done_key(PREFIX, vehicle, up)
         keys[k], tags[k] = Done, f"done/{up}"
