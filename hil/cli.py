@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from hil import (
+    bench_cmd,
     check_cmd,
     compare_cmd,
     fault_cmd,
@@ -38,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     check_cmd.add_parser(sub)
     record_cmd.add_parser(sub)
     replay_cmd.add_parser(sub)
+    bench_cmd.add_parser(sub)
     return p
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
@@ -20,7 +21,7 @@ from shared.protocol import (
     ShipState,
 )
 from shared.protocol import BeaconParams as BeaconMsg
-from shared.runtime import Outputs, RuntimeConfig, Service
+from shared.runtime import Outputs, RuntimeConfig, Service, new_trace
 
 _HISTORY_S = 0.5
 
@@ -65,6 +66,7 @@ class AcquisitionService(Service[AcquisitionConfig]):
         self.rng = np.random.default_rng([runtime.seed, 3])
         self.window_s = cfg.channel.n_samples / cfg.channel.fs_hz
         self.next_t0_s: float | None = None
+        self.trace = new_trace()  # (publish time, seq) of each buffer, with HIL_TRACE
         self.skipped: dict[str, int] = {"no_beacon": 0, "no_track": 0, "wav_ended": 0}
         self.wav: WavSource | None = None
         if cfg.source == "wav":  # a missing or wrong file stops start-up, naming the file
@@ -127,7 +129,8 @@ class AcquisitionService(Service[AcquisitionConfig]):
                 self.rng,
             )
         quantized = buf.samples.dtype == np.int16
-        self.out.publish(
+        t_pub = time.monotonic()
+        sent = self.out.publish(
             "buffer",
             AcqBuffer(
                 seq=0,
@@ -142,10 +145,15 @@ class AcquisitionService(Service[AcquisitionConfig]):
                 samples=buf.samples,
             ),
         )
+        if self.trace is not None:
+            self.trace.append((t_pub, sent.seq))
         self.next_t0_s = t0 + self.window_s
         # In realtime a late timer must not fall further behind: skip to the newest window.
         if self.next_t0_s + 2 * self.window_s <= t_s:
             self.next_t0_s = t_s - self.window_s
 
     def status(self) -> dict[str, object]:
-        return {"skipped": dict(self.skipped)}
+        out: dict[str, object] = {"skipped": dict(self.skipped)}
+        if self.trace is not None:
+            out["trace_pub"] = list(self.trace)
+        return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -11,7 +12,7 @@ import numpy as np
 from shared.config import require
 from shared.geometry import wrap_angle
 from shared.protocol import AuvState, Message, NavSensors, ThrustCommand
-from shared.runtime import Outputs, RuntimeConfig, Service
+from shared.runtime import Outputs, RuntimeConfig, Service, new_trace
 from shared.vehicle import VehicleParams, rk4_stepper
 
 
@@ -110,9 +111,12 @@ class PlantService(Service[PlantConfig]):
         self.next_publish_s = 0.0
         self.rng = np.random.default_rng([runtime.seed, 2])
         self.commands = 0
+        self.trace = new_trace()  # (receive time, fix_seq) of each command, with HIL_TRACE
 
     def on_message(self, topic: str, msg: Message) -> None:
         assert isinstance(msg, ThrustCommand)
+        if self.trace is not None:
+            self.trace.append((time.monotonic(), msg.fix_seq))
         self.tau = msg.tau
         self.commands += 1
 
@@ -175,5 +179,8 @@ class PlantService(Service[PlantConfig]):
             ),
         )
 
-    def status(self) -> dict[str, float]:
-        return {"commands": self.commands, "sim_t_s": self.t_s}
+    def status(self) -> dict[str, object]:
+        out: dict[str, object] = {"commands": self.commands, "sim_t_s": self.t_s}
+        if self.trace is not None:
+            out["trace_rx"] = list(self.trace)
+        return out

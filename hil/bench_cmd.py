@@ -1,0 +1,429 @@
+"""`hil bench`: how fast the distributed emulation runs on this machine, beside its floors.
+
+One invocation measures, in this order (see docs/performance.md for what each one means and
+the numbers reached):
+
+* ``inproc_wall_s``: the 100 s nominal scenario (PD) with every service's code in this process
+  and no messaging (:mod:`hil.inproc`): the compute floor;
+* ``rtf_lockstep_pd``, ``rtf_lockstep_mpc``: simulated seconds per wall second of the same
+  scenario as six processes over Zenoh in lockstep, and ``overhead_ratio`` (PD wall time over
+  the in-process wall time); ``cpu_s_per_sim_s`` (and ``_mpc``): each process's CPU seconds
+  per simulated second (services' own ``cpu_s`` status counters; the launcher's from here);
+* ``hop_us_p50``, ``hop_us_p99``: one-way latency of a 16 KB message between two processes
+  through :class:`shared.bus.Bus` (a TopicPublisher, ``Bus.subscribe`` into the inbox, taken
+  by the main thread), paced every millisecond, beside ``hop_bare_us_p50``/``_p99`` from two
+  bare zenoh-python processes (``scripts/bench_bare.py hop``) with the same size and pacing;
+* ``e2e_ms_p50``, ``e2e_ms_p99`` (PD; ``_mpc`` for MPC): in realtime, from the acquisition
+  publishing a buffer to the plant taking in the thrust command computed from it
+  (``ThrustCommand.fix_seq`` = ``Fix.buffer_seq`` = the buffer's seq, timestamps recorded by
+  both services with ``HIL_TRACE`` set), beside ``e2e_bare_ms_p50``/``_p99`` from four bare
+  zenoh-python processes doing only an rfft and a 3x3 product (``scripts/bench_bare.py
+  chain``); ``deadline_miss_frac`` (and ``_mpc``): share of control periods whose command
+  reached the plant after the next buffer was published (or never).
+
+``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
+lockstep runs, 200 hops, 5 s realtime) for a smoke test. Benchmarks print numbers: nothing
+here asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from hil.inproc import run_inproc
+from hil.launcher import RunError, RunOptions, RunRecord, run_scenario
+from hil.run_cmd import apply_cli, default_out
+from hil.scenario import Scenario, load_scenario
+from shared.protocol import HEADER, SERVICES, AcqBuffer, Topic
+
+KEYS = (
+    "rtf_lockstep_pd",
+    "rtf_lockstep_mpc",
+    "inproc_wall_s",
+    "overhead_ratio",
+    "hop_us_p50",
+    "hop_us_p99",
+    "hop_bare_us_p50",
+    "hop_bare_us_p99",
+    "e2e_ms_p50",
+    "e2e_ms_p99",
+    "e2e_ms_p50_mpc",
+    "e2e_ms_p99_mpc",
+    "e2e_bare_ms_p50",
+    "e2e_bare_ms_p99",
+    "deadline_miss_frac",
+    "deadline_miss_frac_mpc",
+    "cpu_s_per_sim_s",
+    "cpu_s_per_sim_s_mpc",
+)
+"""Every key of ``hil bench --json`` that the issue asks for (others give context)."""
+
+BARE_SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench_bare.py"
+HOP_TOPIC = Topic(0, "bench_hop", "bench/hop", AcqBuffer, "bench", 1000.0)
+HOP_SAMPLES = 1000  # 4 x 1000 float32: a 16 KB AcqBuffer (16044 bytes on the wire)
+HOP_PERIOD_S = 0.001
+WARMUP_S = 1.0  # realtime: the first second (services starting their timers) is not counted
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def _pct(x: np.ndarray, q: float, scale: float = 1.0) -> float | None:
+    return float(np.percentile(x, q) * scale) if x.size else None
+
+
+def _progress(enabled: bool, text: str) -> None:
+    if enabled:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _scenario(
+    law: Literal["pd", "mpc"], clock: Literal["lockstep", "realtime"], duration_s: float
+) -> Scenario:
+    return apply_cli(load_scenario("nominal"), law, clock, None, duration_s)
+
+
+def _run(sc: Scenario, out: Path, trace: bool = False) -> tuple[RunRecord, float]:
+    """One multi-process run; returns its record and the launcher's CPU seconds during it."""
+    cpu: dict[str, float] = {}
+
+    def ready(_locator: str) -> None:
+        cpu["t0"] = time.process_time()
+
+    env = {"HIL_TRACE": "1"} if trace else {}
+    rec = run_scenario(sc, RunOptions(out_dir=out, progress=False, service_env=env, on_ready=ready))
+    return rec, time.process_time() - cpu.get("t0", time.process_time())
+
+
+def _cpu_per_sim_s(rec: RunRecord, launcher_cpu_s: float) -> dict[str, float]:
+    out = {
+        name: round(float(rec.statuses.get(name, {}).get("cpu_s", float("nan"))) / rec.sim_s, 5)
+        for name in SERVICES
+    }
+    out["launcher"] = round(launcher_cpu_s / rec.sim_s, 5)
+    return out
+
+
+def e2e_from_traces(
+    trace_pub: list[tuple[float, int]], trace_rx: list[tuple[float, int]], warmup_s: float
+) -> dict[str, Any]:
+    """Sense-to-actuate latencies and deadline misses from the two services' traces.
+
+    Parameters
+    ----------
+    trace_pub : list of (monotonic s, seq)
+        When the acquisition published each buffer.
+    trace_rx : list of (monotonic s, fix_seq)
+        When the plant took in each command; the first command carrying a buffer's seq is the
+        one computed from it (a watchdog command repeats the last seq).
+    warmup_s : float
+        Buffers published in the first ``warmup_s`` of the trace are left out.
+
+    Returns
+    -------
+    dict
+        ``e2e_s`` (array of latencies), ``periods`` (buffers that had a next buffer),
+        ``late`` (command after the next buffer), ``missing`` (no command).
+    """
+    pub = sorted(trace_pub, key=lambda r: r[1])
+    rx: dict[int, float] = {}
+    for t, seq in trace_rx:
+        rx.setdefault(int(seq), float(t))
+    if not pub:
+        return {"e2e_s": np.zeros(0), "periods": 0, "late": 0, "missing": 0}
+    t_start = pub[0][0] + warmup_s
+    lat, late, missing, periods = [], 0, 0, 0
+    for (t, seq), (t_next, _) in itertools.pairwise(pub):
+        if t < t_start:
+            continue
+        periods += 1
+        t_rx = rx.get(int(seq))
+        if t_rx is None:
+            missing += 1
+            continue
+        lat.append(t_rx - t)
+        if t_rx > t_next:
+            late += 1
+    return {"e2e_s": np.array(lat), "periods": periods, "late": late, "missing": missing}
+
+
+# -- the hop through shared.bus ---------------------------------------------------------------
+
+
+def _role_hop_recv(listen: str, n: int) -> None:
+    from shared.bus import Bus, BusConfig
+
+    bus = Bus(BusConfig(mode="peer", listen=(listen,)), "bench-recv")
+    bus.subscribe(HOP_TOPIC.key(bus.cfg.prefix, bus.cfg.vehicle), "hop")
+    print("ready", flush=True)
+    lat = []
+    get = bus.inbox.get
+    unpack = HEADER.unpack_from
+    try:
+        for _ in range(n):
+            _tag, payload = get(timeout=30.0)
+            now = time.monotonic()
+            lat.append(now - unpack(payload, 0)[4])  # header t_s = the send time
+    finally:
+        print(json.dumps({"lat_s": lat}), flush=True)
+        bus.close()
+
+
+def _role_hop_send(connect: str, n: int) -> None:
+    from shared.bus import Bus, BusConfig, TopicPublisher
+
+    bus = Bus(BusConfig(mode="peer", connect=(connect,)), "bench-send")
+    pub = TopicPublisher(bus, HOP_TOPIC)
+    deadline = time.monotonic() + 10.0
+    while not list(bus.session.info.peers_zid()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.5)  # the subscriber's declaration reaches this session
+    samples = np.random.default_rng(1).standard_normal((4, HOP_SAMPLES)).astype(np.float32)
+    msg = AcqBuffer(seq=0, t_s=0.0, n_channels=4, n_samples=HOP_SAMPLES, samples=samples)
+    for _ in range(n):
+        pub.publish(msg.replace(t_s=time.monotonic()))
+        time.sleep(HOP_PERIOD_S)
+    time.sleep(0.3)
+    bus.close()
+
+
+def _spawn(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, text=True
+    )
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def measure_hop(n: int) -> dict[str, Any]:
+    """One-way latency through shared.bus between two processes (see the module docstring)."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    me = [sys.executable, "-m", "hil.bench_cmd"]
+    recv = _spawn([*me, "_hop_recv", ep, str(n)])
+    send: subprocess.Popen[str] | None = None
+    try:
+        assert recv.stdout is not None
+        if recv.stdout.readline().strip() != "ready":
+            raise RuntimeError("the bench receiver did not start")
+        send = _spawn([*me, "_hop_send", ep, str(n)])
+        out, _ = recv.communicate(timeout=60 + n * HOP_PERIOD_S * 5)
+        send.wait(timeout=30)
+    finally:
+        for p in (recv, send):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    lat = np.array(json.loads(out.strip().splitlines()[-1])["lat_s"])[min(50, n // 10) :]
+    return {"hop_us_p50": _pct(lat, 50, 1e6), "hop_us_p99": _pct(lat, 99, 1e6), "n": int(lat.size)}
+
+
+def _bare(args: list[str], timeout_s: float) -> dict[str, Any]:
+    """Run scripts/bench_bare.py (which imports nothing from this project) and parse its JSON."""
+    res = subprocess.run(
+        [sys.executable, str(BARE_SCRIPT), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=True,
+    )
+    value: dict[str, Any] = json.loads(res.stdout.strip().splitlines()[-1])
+    return value
+
+
+# -- the whole bench --------------------------------------------------------------------------
+
+
+def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]:
+    """Run every measurement; returns the JSON document (keys :data:`KEYS` and context)."""
+    lockstep_s = 10.0 if quick else 100.0
+    realtime_s = 5.0 if quick else 60.0
+    n_hops = 200 if quick else 2000
+    bare_chain_s = 5.0 if quick else 30.0
+    doc: dict[str, Any] = {
+        "quick": quick,
+        "machine": {"cpus": os.cpu_count(), "loadavg_start": list(os.getloadavg())},
+        "durations_s": {"lockstep": lockstep_s, "realtime": realtime_s, "bare_chain": bare_chain_s},
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    _progress(progress, f"in-process reference, {lockstep_s:g} s PD ...")
+    ref = run_inproc(_scenario("pd", "lockstep", lockstep_s))
+    doc["inproc_wall_s"] = ref.wall_s
+    doc["inproc_cpu_us_per_tick"] = {k: round(v / ref.ticks * 1e6, 1) for k, v in ref.cpu_s.items()}
+
+    laws: tuple[Literal["pd", "mpc"], ...] = ("pd", "mpc")
+    for law in laws:
+        _progress(progress, f"lockstep {law}, {lockstep_s:g} s, six processes ...")
+        rec, launcher_cpu = _run(
+            _scenario(law, "lockstep", lockstep_s), out_dir / f"lockstep-{law}"
+        )
+        sfx = "" if law == "pd" else "_mpc"
+        doc[f"rtf_lockstep_{law}"] = rec.sim_s / rec.wall_s
+        doc[f"wall_lockstep_{law}_s"] = rec.wall_s
+        doc[f"cpu_s_per_sim_s{sfx}"] = _cpu_per_sim_s(rec, launcher_cpu)
+        if law == "pd":
+            doc["overhead_ratio"] = rec.wall_s / ref.wall_s
+
+    _progress(progress, f"hop through shared.bus, {n_hops} x 16 KB ...")
+    doc.update(measure_hop(n_hops))
+    _progress(progress, f"hop, bare zenoh-python, {n_hops} x 16 KB ...")
+    bare = _bare(["hop", "--n", str(n_hops), "--size", "16044"], 120 + n_hops * 0.01)
+    doc["hop_bare_us_p50"] = bare["hop_us"]["p50"]
+    doc["hop_bare_us_p99"] = bare["hop_us"]["p99"]
+
+    _progress(
+        progress,
+        f"sense-to-actuate floor, four bare zenoh-python processes, {bare_chain_s:g} s ...",
+    )
+    chain = _bare(["chain", "--duration-s", str(bare_chain_s)], 120 + bare_chain_s * 3)
+    doc["e2e_bare_ms_p50"] = chain["chain_ms"]["p50"]
+    doc["e2e_bare_ms_p99"] = chain["chain_ms"]["p99"]
+
+    for law in laws:
+        _progress(progress, f"realtime {law}, {realtime_s:g} s, sense-to-actuate latency ...")
+        rec, _ = _run(
+            _scenario(law, "realtime", realtime_s), out_dir / f"realtime-{law}", trace=True
+        )
+        acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
+        e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
+        sfx = "" if law == "pd" else "_mpc"
+        lat = e2e["e2e_s"]
+        doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
+        doc[f"e2e_ms_p99{sfx}"] = _pct(lat, 99, 1e3)
+        periods = e2e["periods"]
+        doc[f"deadline_miss_frac{sfx}"] = (
+            (e2e["late"] + e2e["missing"]) / periods if periods else None
+        )
+        doc[f"e2e_detail{sfx}"] = {
+            "periods": periods,
+            "late": e2e["late"],
+            "missing": e2e["missing"],
+            "e2e_ms_max": _pct(lat, 100, 1e3),
+            "timer_deadline_misses": {
+                n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
+            },
+        }
+    doc["machine"]["loadavg_end"] = list(os.getloadavg())
+    return doc
+
+
+TARGETS: dict[str, tuple[str, Any]] = {
+    "rtf_lockstep_pd": (">=", 50.0),
+    "rtf_lockstep_mpc": (">=", 30.0),
+    "overhead_ratio": ("<=", 2.0),
+    "e2e_ms_p99": ("<=", 5.0),
+    "e2e_ms_p99_mpc": ("<=", 5.0),
+    "deadline_miss_frac": ("<=", 0.0),
+    "deadline_miss_frac_mpc": ("<=", 0.0),
+}
+
+
+def _targets(doc: dict[str, Any]) -> dict[str, tuple[str, float]]:
+    out = {k: (op, float(v)) for k, (op, v) in TARGETS.items()}
+    if doc.get("hop_bare_us_p50"):
+        out["hop_us_p50"] = ("<=", 1.5 * doc["hop_bare_us_p50"])
+    if doc.get("e2e_bare_ms_p50"):
+        out["e2e_ms_p50"] = ("<=", 1.25 * doc["e2e_bare_ms_p50"])
+    return out
+
+
+def table(doc: dict[str, Any]) -> str:
+    """The human-readable summary: each measurement, its target and whether it is met."""
+    targets = _targets(doc)
+    units = {"us": " us", "ms": " ms", "_s": " s"}
+    lines = [f"  {'measurement':<24} {'value':>12}   {'target':<14} met"]
+    for key in KEYS:
+        v = doc.get(key)
+        if isinstance(v, dict):
+            continue
+        unit = next((u for k, u in units.items() if k in key), "")
+        val = "-" if v is None else f"{v:.4g}{unit}"
+        tgt, met = "", ""
+        if key in targets and v is not None:
+            op, lim = targets[key]
+            tgt = f"{op} {lim:.4g}"
+            met = "yes" if (v >= lim if op == ">=" else v <= lim) else "NO"
+        lines.append(f"  {key:<24} {val:>12}   {tgt:<14} {met}")
+    for key in ("cpu_s_per_sim_s", "cpu_s_per_sim_s_mpc"):
+        cpu = doc.get(key) or {}
+        lines.append(
+            f"  {key}: " + ", ".join(f"{n} {v:.3f}" for n, v in cpu.items()) + " (CPU s / sim s)"
+        )
+    m = doc.get("machine", {})
+    lines.append(
+        f"  machine: {m.get('cpus')} CPUs, load average {m.get('loadavg_start', [0])[0]:.2f} "
+        f"at start, {m.get('loadavg_end', [0])[0]:.2f} at end"
+    )
+    return "\n".join(lines)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="measure speed and latency of the distributed emulation on this machine",
+        description=(
+            "Run the nominal scenario in-process and as six processes (lockstep, PD and MPC), "
+            "measure a 16 KB hop through the bus and the sense-to-actuate latency in realtime, "
+            "each beside a bare zenoh-python baseline measured in the same run; print a table "
+            "(or one JSON object). The numbers depend on the machine and its load."
+        ),
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--quick", action="store_true", help="short runs (smoke test): 10 s, 200 hops")
+    p.add_argument(
+        "--out", type=Path, help="folder for the runs' logs (default: runs/bench-<time>)"
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = args.out or default_out("bench")
+    try:
+        doc = measure(args.quick, out, progress=not args.json)
+    except (RunError, RuntimeError, subprocess.SubprocessError) as exc:
+        print(f"hil bench: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("hil bench: interrupted; every process has been stopped", file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(table(doc))
+        print(f"  logs in {out}/")
+    return 0
+
+
+def _main_role(argv: list[str]) -> int:
+    """``python -m hil.bench_cmd _hop_recv EP N`` / ``_hop_send EP N``: the hop's two ends."""
+    role, endpoint, n = argv[0], argv[1], int(argv[2])
+    if role == "_hop_recv":
+        _role_hop_recv(endpoint, n)
+    elif role == "_hop_send":
+        _role_hop_send(endpoint, n)
+    else:
+        raise SystemExit(f"unknown role {role!r}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main_role(sys.argv[1:]))
+
+
+__all__ = ["KEYS", "e2e_from_traces", "measure", "table"]
