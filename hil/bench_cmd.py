@@ -19,7 +19,8 @@ the numbers reached):
   both services with ``HIL_TRACE`` set), beside ``e2e_bare_ms_p50``/``_p99`` from four bare
   zenoh-python processes doing only an rfft and a 3x3 product (``scripts/bench_bare.py
   chain``); ``deadline_miss_frac`` (and ``_mpc``): share of control periods whose command
-  reached the plant after the next buffer was published (or never).
+  reached the plant after the next buffer was published (periods without a command, because
+  the fix was invalid, are counted apart in ``e2e_detail``).
 
 ``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
 lockstep runs, 200 hops, 5 s realtime) for a smoke test. Benchmarks print numbers: nothing
@@ -307,13 +308,16 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
         doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
         doc[f"e2e_ms_p99{sfx}"] = _pct(lat, 99, 1e3)
         periods = e2e["periods"]
-        doc[f"deadline_miss_frac{sfx}"] = (
-            (e2e["late"] + e2e["missing"]) / periods if periods else None
-        )
+        # A period whose fix was invalid (e.g. gated by the Kalman filter) has no command at
+        # all: counted apart, as it says nothing about timing.
+        doc[f"deadline_miss_frac{sfx}"] = e2e["late"] / periods if periods else None
         doc[f"e2e_detail{sfx}"] = {
             "periods": periods,
             "late": e2e["late"],
-            "missing": e2e["missing"],
+            "no_command": e2e["missing"],
+            "localizer": {
+                k: rec.statuses.get("localizer", {}).get(k) for k in ("fixes", "valid", "gated")
+            },
             "e2e_ms_max": _pct(lat, 100, 1e3),
             "timer_deadline_misses": {
                 n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
