@@ -185,3 +185,10 @@ def test_protocol_doc_matches_code() -> None:
     assert begin in doc and end in doc
     section = doc.split(begin, 1)[1].split(end, 1)[0]
     assert section == generated(), "docs/protocol.md is stale: regenerate its tables"
+
+
+def test_fix_reason_codes_match_the_localizer() -> None:
+    """The wire's reason codes and the localizer core's enum are the same numbering."""
+    from services.localizer.core import FixReason
+
+    assert {m.name: m.value for m in FixReason} == {m.name: m.value for m in P.FixReasonCode}
