@@ -11,6 +11,7 @@ crashed service, a stalled service, an exception), so no process of the run is l
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -548,9 +549,10 @@ class Launcher:
                 raise RunError(f"{name} did not announce itself after its restart")
             time.sleep(0.01)
         self.supervisor.on_restart(name, t_s, k)
+        waited = "; the clock waited" if self.sc.clock == "lockstep" else ""
         self._progress(
             f"  restarted {name} at t = {t_s:.2f} s (tick {k}, pid {proc.pid}, up after "
-            f"{time.monotonic() - t_spawn:.1f} s wall{'; the clock waited' if self.sc.clock == 'lockstep' else ''})"
+            f"{time.monotonic() - t_spawn:.1f} s wall{waited})"
         )
 
     # -- stop ---------------------------------------------------------------------------------
@@ -568,10 +570,8 @@ class Launcher:
         self.stopping = True
         for p in self.procs.values():
             if p.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + 5.0
         for p in self.procs.values():
             try:
@@ -584,7 +584,7 @@ class Launcher:
     def run(self) -> RunRecord:
         """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
         self.opts.out_dir.mkdir(parents=True, exist_ok=True)
-        t_wall0 = time.monotonic()
+        time.monotonic()
         try:
             locator = self._open_router()
             self.locator = locator
@@ -613,7 +613,7 @@ class Launcher:
             self._wait_mesh()
             if self.opts.on_ready is not None:
                 self.opts.on_ready(locator)
-            n_ticks = int(round(self.sc.duration_s / self.sc.dt_s))
+            n_ticks = round(self.sc.duration_s / self.sc.dt_s)
             t_run0 = time.monotonic()
             if self.sc.clock == "lockstep":
                 ticks = self._lockstep(n_ticks)

@@ -266,9 +266,9 @@ class Runner:
             log.exception("%s: handler failed on %s", self.cls.NAME, tag)
             self.bus.reject(tag, f"handler error: {type(exc).__name__}: {exc}")
             return
-        if self.runtime.clock == "realtime" and tag == self.cls.REALTIME_TRIGGER:
-            if self.epoch is not None:
-                self._step(self._now(), -1)
+        realtime = self.runtime.clock == "realtime"
+        if realtime and tag == self.cls.REALTIME_TRIGGER and self.epoch is not None:
+            self._step(self._now(), -1)
 
     def _tick_from_upstream(self) -> None:
         """Tick k (and t_k) once every same-tick upstream has announced done(k)."""

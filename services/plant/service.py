@@ -123,7 +123,7 @@ class PlantService(Service[PlantConfig]):
     def step(self, t_s: float, k: int) -> None:
         cfg = self.cfg
         # Integer step count from the start: no drift of the 5 ms grid over long runs.
-        target = int(math.floor(t_s / cfg.dt_s + 1e-9))
+        target = math.floor(t_s / cfg.dt_s + 1e-9)
         if self.n_steps < target:
             # rk4_step on plain floats (rk4_stepper: the same bits, a seventh of the cost).
             x = tuple(self.x.tolist())

@@ -59,7 +59,7 @@ class ShipService(Service[ShipConfig]):
     def step(self, t_s: float, k: int) -> None:
         cfg = self.cfg
         t0 = t_s if self.t_prev is None else self.t_prev
-        n = max(int(round((t_s - t0) / cfg.track_step_s)), 0)
+        n = max(round((t_s - t0) / cfg.track_step_s), 0)
         times = np.linspace(t0, t_s, n + 1)
         states = self.path.states(times)
         s = states[-1]
