@@ -169,6 +169,9 @@ def test_subscribers_reject_malformed_messages_and_go_on(tmp_path: Path,
 
     def inject(locator: str) -> None:
         session = zenoh.open(zenoh_config(BusConfig(mode="client", connect=(locator,))))
+        # A put right after open can go out before the session has learnt the subscribers'
+        # routes and be lost; give the declarations time to arrive.
+        time.sleep(1.0)
         try:
             for name in ("ship_truth", "auv_truth", "beacon", "nav", "buffer", "fix", "thrust",
                          "telemetry"):
