@@ -36,7 +36,7 @@ from services.localizer.service import LocalizerService
 from services.modem.service import ModemService
 from services.plant.service import PlantService
 from services.ship.service import ShipService
-from shared.bus import Bus, BusConfig, query_json, session_locators
+from shared.bus import Bus, BusConfig, TopicPublisher, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import Supervisor
 from shared.protocol import (
@@ -138,6 +138,13 @@ class Launcher:
         self.locator = ""
         self.supervisor = Supervisor(scenario.faults)
         self.retired: dict[str, list[dict[str, Any]]] = {}
+        # Lockstep clock: the last tick issued, and the last one the done callback may issue
+        # by itself (-1: every tick goes through the main thread, which supervises services).
+        self._clock_lock = threading.Lock()
+        self._clock_evt = threading.Event()
+        self._k_issued = -1
+        self._auto_last = -1
+        self._tick_pub: TopicPublisher | None = None
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -185,15 +192,46 @@ class Launcher:
         self._alive_sub = self.bus.session.liveliness().declare_subscriber(
             alive_key(self.opts.prefix, self.opts.vehicle, "*"), self._on_alive, history=True
         )
+        # Recorded messages and dones are taken in on Zenoh's thread (no thread to wake per
+        # message); in lockstep the last done of a tick issues the next one from there.
         for name in RECORDED:
-            self.bus.subscribe(
-                TOPICS[name].key(self.opts.prefix, self.opts.vehicle), name, self.inbox
+            self.bus.subscribe_direct(
+                TOPICS[name].key(self.opts.prefix, self.opts.vehicle), name, self._on_recorded
             )
         for s in SERVICES:
-            self.bus.subscribe(
-                done_key(self.opts.prefix, self.opts.vehicle, s), "\x00done:" + s, self.inbox
+            self.bus.subscribe_direct(
+                done_key(self.opts.prefix, self.opts.vehicle, s), s, self._on_done
             )
         return locator
+
+    def _on_recorded(self, topic: str, payload: bytes) -> None:
+        self.recorded[topic].append(payload)
+
+    def _on_done(self, who: str, payload: bytes) -> None:
+        """A service's done (on Zenoh's thread). When it completes tick k and the clock may run
+        on by itself (:attr:`_auto_last`), issue k+1 at once; else wake the main thread."""
+        try:
+            d = decode(payload, Done)
+        except DecodeError as exc:
+            log.warning("harness: bad done from %s: %s", who, exc)
+            return
+        with self._clock_lock:
+            prev = self.dones[who]
+            if prev is None or d.tick > prev.tick:
+                self.dones[who] = d
+            k = self._k_issued
+            if k < 0 or any(self._done_tick(s) < k for s in SERVICES):
+                return
+            if k < self._auto_last:
+                self._issue(k + 1)
+                return
+        self._clock_evt.set()  # tick k complete: the main thread issues the next, or ends
+
+    def _issue(self, k: int) -> None:
+        """Publish tick k (caller holds :attr:`_clock_lock`)."""
+        assert self._tick_pub is not None
+        self._k_issued = k
+        self._tick_pub.publish(ClockTick(seq=0, t_s=k * self.sc.dt_s, tick=k, dt_s=self.sc.dt_s))
 
     def _service_config(self, name: str) -> Any:
         return getattr(self.sc, name)
@@ -314,23 +352,12 @@ class Launcher:
 
     # -- clocks -------------------------------------------------------------------------------
     def _drain(self, block_s: float) -> tuple[str, bytes] | None:
+        """Wait up to ``block_s`` for a liveliness event (recorded messages and dones do not
+        come through the inbox)."""
         try:
-            item = self.inbox.get(timeout=block_s)
+            return self.inbox.get(timeout=block_s)
         except queue.Empty:
             return None
-        tag, payload = item
-        if tag.startswith("\x00done:"):
-            who = tag[6:]
-            try:
-                d = decode(payload, Done)
-            except DecodeError:
-                return item
-            prev = self.dones[who]
-            if prev is None or d.tick > prev.tick:
-                self.dones[who] = d
-        elif tag in self.recorded:
-            self.recorded[tag].append(payload)
-        return item
 
     def _done_tick(self, name: str) -> int:
         d = self.dones[name]
@@ -348,48 +375,64 @@ class Launcher:
         return True
 
     def _lockstep(self, n_ticks: int) -> int:
+        """Issue ticks 0..n_ticks, each once every service is done with the one before.
+
+        Without service faults the done callback issues the next tick itself (one thread
+        fewer on the critical path); this thread then only watches for deaths, stalls and
+        progress. With service faults every tick waits here for the supervisor."""
         assert self.bus is not None
-        tick_pub = self.bus.publisher(TOPICS["tick"])
+        self._tick_pub = self.bus.publisher(TOPICS["tick"])
         dt = self.sc.dt_s
         stall = self.sc.stall_timeout_s
         t_wall0 = time.monotonic()
         next_report = 0.0
-        for k in range(n_ticks + 1):
-            t_s = k * dt
-            self._supervise_lockstep(k, t_s)
-            tick_pub.publish(ClockTick(seq=0, t_s=t_s, tick=k, dt_s=dt))
-            t_issue = time.monotonic()
-            last_check = t_issue
-            while True:
-                pending = [s for s in SERVICES if self._done_tick(s) < k]
-                if not pending:
-                    break
-                self._drain(0.05)
-                now = time.monotonic()
-                if now - last_check > 0.05:
-                    last_check = now
-                    dead = self._unsupervised_deaths(t_s, k)
-                    if dead:
-                        name = dead[0].split(" ")[0]
-                        raise RunError(
-                            f"service {dead[0]} died at t = {t_s:.2f} s (tick {k}):\n"
-                            f"{self._log_tail(name)}"
-                        )
-                    if now - t_issue > stall:
-                        with self.alive_lock:
-                            gone = [s for s in pending if s not in self.alive]
-                        extra = f" ({', '.join(gone)} not alive)" if gone else ""
-                        raise RunError(
-                            f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
-                            f"{', '.join(pending)} within {stall:g} s{extra}"
-                        )
-            if self.opts.progress and t_s >= next_report:
-                wall = time.monotonic() - t_wall0
-                self._progress(
-                    f"  t = {t_s:6.1f} / {self.sc.duration_s:g} s   "
-                    f"wall {wall:6.1f} s   rtf {t_s / wall if wall > 0 else 0:6.1f}"
-                )
-                next_report += max(self.sc.duration_s / 10, dt)
+        auto = not self.supervisor.spec.services
+        seen_k, t_issue, last_check = -1, t_wall0, t_wall0
+        while True:
+            with self._clock_lock:
+                k = self._k_issued
+                pending = [s for s in SERVICES if self._done_tick(s) < k] if k >= 0 else []
+            if k >= 0 and not pending and k >= n_ticks:
+                break
+            if not pending and not (auto and k >= 0):
+                t_next = (k + 1) * dt
+                self._supervise_lockstep(k + 1, t_next)
+                with self._clock_lock:
+                    if auto:
+                        self._auto_last = n_ticks
+                    self._issue(k + 1)
+                continue
+            now = time.monotonic()
+            if k != seen_k:
+                seen_k, t_issue = k, now
+                t_s = k * dt
+                if self.opts.progress and t_s >= next_report:
+                    wall = now - t_wall0
+                    self._progress(
+                        f"  t = {t_s:6.1f} / {self.sc.duration_s:g} s   "
+                        f"wall {wall:6.1f} s   rtf {t_s / wall if wall > 0 else 0:6.1f}"
+                    )
+                    next_report += max(self.sc.duration_s / 10, dt)
+            if now - last_check > 0.05:
+                last_check = now
+                t_s = k * dt
+                dead = self._unsupervised_deaths(t_s, k)
+                if dead:
+                    name = dead[0].split(" ")[0]
+                    raise RunError(
+                        f"service {dead[0]} died at t = {t_s:.2f} s (tick {k}):\n"
+                        f"{self._log_tail(name)}"
+                    )
+                if pending and now - t_issue > stall:
+                    with self.alive_lock:
+                        gone = [s for s in pending if s not in self.alive]
+                    extra = f" ({', '.join(gone)} not alive)" if gone else ""
+                    raise RunError(
+                        f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
+                        f"{', '.join(pending)} within {stall:g} s{extra}"
+                    )
+            self._clock_evt.wait(0.05)
+            self._clock_evt.clear()
         return n_ticks + 1
 
     def _realtime(self, epoch: float) -> int:

@@ -5,9 +5,9 @@ Every service and the launcher talk through :class:`Bus`. It
 * opens a Zenoh session with multicast scouting off and only the endpoints it is given (the
   launcher hands out loopback endpoints; a lab network would hand out its own);
 * numbers every published message per topic (the header ``seq``) and counts what it publishes;
-* delivers received payloads into one :class:`queue.SimpleQueue` (never blocks the Zenoh
-  thread: a slow service cannot stall the session) for the service's single main thread, where
-  they are decoded and validated; rejects are counted per reason;
+* delivers received payloads either to a handler on Zenoh's receive thread (the services:
+  :meth:`Bus.subscribe_direct`) or into a :class:`queue.SimpleQueue` that never blocks that
+  thread (the launcher and the tools: :meth:`Bus.subscribe`); rejects are counted per reason;
 * declares the service's liveliness token and answers its status query as JSON;
 * passes every outgoing message through the topic's :class:`~shared.faults.Impairment` (if
   any), so fault injection needs no code in the services.
@@ -242,7 +242,7 @@ class Bus:
         """Deliver every sample on ``key`` into ``inbox`` (default: this bus's) as (tag, bytes).
 
         The callback only copies the payload into the queue, so Zenoh's thread never waits
-        on the service.
+        on the reader (the launcher and the tools read this way).
         """
         target = self.inbox if inbox is None else inbox
         put = target.put
@@ -251,6 +251,22 @@ class Bus:
             put((tag, sample.payload.to_bytes()))
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_direct(self, key: str, tag: str, handler: Callable[[str, bytes], None]) -> None:
+        """Call ``handler(tag, payload)`` on Zenoh's receive thread for every sample on ``key``.
+
+        This is how a service reads: with Zenoh's runtime on one thread (``ZENOH_RUNTIME``),
+        every subscription's samples arrive on that thread in turn, so the handler runs the
+        service without another thread to wake (one wake-up per message instead of three:
+        ~40 us of CPU each here, docs/performance.md). While the handler runs, this session
+        receives nothing else; it must catch its own exceptions (Zenoh would print and drop).
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(tag, sample.payload.to_bytes())
+
+        cb = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._subs.append(self.session.declare_subscriber(key, cb))
 
     # -- presence and status ------------------------------------------------------------------
     def announce(self) -> None:

@@ -25,7 +25,6 @@ import ctypes
 import json
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -135,6 +134,10 @@ class Service(Generic[C]):
         """Service-specific counters added to the status answer."""
         return {}
 
+    def realtime_phase_s(self) -> float:
+        """Realtime, timer-driven: offset of this service's timer from the period grid."""
+        return 0.0
+
     @classmethod
     def takes_tick_from_dones(cls, clock: str) -> bool:
         """True when, under ``clock``, this service does not subscribe to ``clock/tick`` but
@@ -194,12 +197,8 @@ class Runner:
         self._tick: ClockTick | None = None
         self._stepped = -1
         self._cpu0 = time.process_time()
-        self._expect: dict[str, type[Message]] = {}
+        self._expect: dict[str, type[Message]] = {n: TOPICS[n].message for n in service_cls.INPUTS}
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
-        for name in service_cls.INPUTS:
-            topic = TOPICS[name]
-            self._expect[name] = topic.message
-            self.bus.subscribe(topic.key(prefix, vehicle), name)
         self.epoch: float | None = runtime.epoch_monotonic or None
         if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
             self.epoch = time.monotonic()
@@ -208,13 +207,19 @@ class Runner:
         # of the six services skip a message per tick, and the tick's fan-out no longer wakes
         # them while ship and plant, the first to step, need the CPU (docs/performance.md).
         self._tick_from_dones = service_cls.takes_tick_from_dones(runtime.clock)
-        if not self._tick_from_dones:
-            self.bus.subscribe(TOPICS["tick"].key(prefix, vehicle), _TICK_TAG)
-        if runtime.clock == "lockstep":
-            for s in self._done:
-                self.bus.subscribe(done_key(prefix, vehicle, s), _DONE_TAG + s)
         self._done_key = done_key(prefix, vehicle, service_cls.NAME)
         self.bus.status_extra = self._status
+        # Messages are handled on Zenoh's receive thread as they arrive (Bus.subscribe_direct);
+        # the main thread runs the realtime timers. The lock keeps the two from interleaving
+        # inside the service. Everything above is set before the first message can arrive.
+        self._lock = threading.Lock()
+        subs = [(TOPICS[n].key(prefix, vehicle), n) for n in service_cls.INPUTS]
+        if not self._tick_from_dones:
+            subs.append((TOPICS["tick"].key(prefix, vehicle), _TICK_TAG))
+        if runtime.clock == "lockstep":
+            subs += [(done_key(prefix, vehicle, s), _DONE_TAG + s) for s in self._done]
+        for key, tag in subs:
+            self.bus.subscribe_direct(key, tag, self._deliver)
 
     def _status(self) -> dict[str, Any]:
         return {
@@ -225,6 +230,19 @@ class Runner:
         }
 
     # -- dispatch -----------------------------------------------------------------------------
+    def _deliver(self, tag: str, payload: bytes) -> None:
+        """One received message (on Zenoh's receive thread): handle it, then step if ready."""
+        if self.stop.is_set():
+            return
+        try:
+            with self._lock:
+                self._handle(tag, payload)
+                if self.runtime.clock == "lockstep":
+                    self._lockstep_advance()
+        except Exception as exc:  # never let one message end this session's deliveries
+            log.exception("%s: failed on a message tagged %r", self.cls.NAME, tag)
+            self.bus.reject(tag.lstrip("\x00"), f"runtime error: {type(exc).__name__}: {exc}")
+
     def _handle(self, tag: str, payload: bytes) -> None:
         if tag == _TICK_TAG:
             try:
@@ -350,39 +368,43 @@ class Runner:
 
     # -- loop ---------------------------------------------------------------------------------
     def run(self) -> None:
-        """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller)."""
+        """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller).
+
+        Messages are handled as they arrive on Zenoh's thread (:meth:`_deliver`); this thread
+        runs the realtime timer, the idle step and the fault layer's due messages."""
         self._cpu0 = time.process_time()
         self.bus.announce()
         log.info("%s up (%s clock)", self.cls.NAME, self.runtime.clock)
-        get = self.bus.inbox.get
         lockstep = self.runtime.clock == "lockstep"
         timer = not lockstep and self.cls.REALTIME_TRIGGER is None
         period = self.cls.REALTIME_PERIOD_S
-        next_due = 0.0
+        next_due = self.service.realtime_phase_s()
         k_rt = 0
+        wait = self.stop.wait
         while not self.stop.is_set():
             timeout = 0.2
-            if timer and self.epoch is not None:
-                now = self._now()
-                if now >= next_due:
-                    self._step(max(now, 0.0), k_rt)
-                    if self.bus.flush is not None:
-                        self.bus.flush(now)
-                    k_rt += 1
-                    next_due = max(next_due + period, 0.0)
-                    if next_due < now - period:  # fell behind: count it, do not burst
-                        self.bus.counters.deadline_misses += 1
-                        next_due = now + period
-                timeout = min(timeout, max(next_due - self._now(), 0.0))
-            if not lockstep and self.epoch is not None:
-                timeout = min(timeout, self._realtime_housekeeping())
-            try:
-                tag, payload = get(timeout=timeout)
-            except queue.Empty:
-                continue
-            self._handle(tag, payload)
             if lockstep:
-                self._lockstep_advance()
+                wait(timeout)
+                continue
+            if self.epoch is None:  # realtime, waiting for the harness's first tick
+                wait(0.005)
+                continue
+            with self._lock:
+                if timer:
+                    now = self._now()
+                    if now >= next_due:
+                        self._step(max(now, 0.0), k_rt)
+                        if self.bus.flush is not None:
+                            self.bus.flush(now)
+                        k_rt += 1
+                        next_due = max(next_due + period, 0.0)
+                        if next_due < now - period:  # fell behind: count it, do not burst
+                            self.bus.counters.deadline_misses += 1
+                            next_due = now + period
+                    timeout = min(timeout, max(next_due - self._now(), 0.0))
+                timeout = min(timeout, self._realtime_housekeeping())
+            if timeout > 0:
+                wait(timeout)
 
     def close(self) -> None:
         self.bus.close()

@@ -217,6 +217,9 @@ def test_localizer_and_controller_never_subscribe_to_truth(monkeypatch: pytest.M
             def subscribe(self, key: str, tag: str, inbox: Any = None) -> None:
                 subscribed.append(key)
 
+            def subscribe_direct(self, key: str, tag: str, handler: Any) -> None:
+                subscribed.append(key)
+
             def publisher(self, topic: Any) -> Any:
                 return object()
 
