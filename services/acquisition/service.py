@@ -34,6 +34,13 @@ class AcquisitionConfig:
     plays the multichannel WAV file ``wav_path`` instead (one channel per hydrophone, any
     sample rate, resampled to ``channel.fs_hz``; samples times ``wav_gain``; the file's first
     sample is t = 0; ``wav_loop`` starts it again at its end). See ``services/acquisition/wav.py``.
+
+    ``realtime_lag_s``: in realtime, the device publishes the window ``[t_k - T, t_k)`` this
+    long after ``t_k``, so that the ship's and the plant's states at ``t_k`` (published at
+    ``t_k``) have arrived and the window is made from truth rather than extrapolated; it also
+    moves the sense-to-actuate chain off the instant at which ship and plant publish
+    (docs/performance.md). A real DAQ has no such lag; the emulated one adds it to the
+    command's delay. Lockstep ignores it.
     """
 
     channel: AcousticChannelConfig = field(default_factory=AcousticChannelConfig)
@@ -41,8 +48,14 @@ class AcquisitionConfig:
     wav_path: str = ""
     wav_gain: float = 1.0
     wav_loop: bool = False
+    realtime_lag_s: float = 0.005
 
     def __post_init__(self) -> None:
+        require(
+            math.isfinite(self.realtime_lag_s) and 0.0 <= self.realtime_lag_s < 0.05,
+            "realtime_lag_s",
+            "must be in [0, 0.05) s",
+        )
         require(self.source != "wav" or bool(self.wav_path), "wav_path", "needed with source wav")
         require(math.isfinite(self.wav_gain) and self.wav_gain > 0, "wav_gain", "must be > 0")
 
@@ -68,6 +81,7 @@ class AcquisitionService(Service[AcquisitionConfig]):
         self.next_t0_s: float | None = None
         self.trace = new_trace()  # (publish time, seq) of each buffer, with HIL_TRACE
         self.skipped: dict[str, int] = {"no_beacon": 0, "no_track": 0, "wav_ended": 0}
+        self.extrapolated: dict[str, float] = {"buffers": 0, "max_ms": 0.0}
         self.wav: WavSource | None = None
         if cfg.source == "wav":  # a missing or wrong file stops start-up, naming the file
             ch = cfg.channel
@@ -119,6 +133,13 @@ class AcquisitionService(Service[AcquisitionConfig]):
             self.skipped["no_track"] += 1
             return
         else:
+            # How far the window outruns the truth it is made from (held at its last value
+            # beyond it, synthesize_buffer): in realtime the timer's lag (realtime_lag_s) lets the states of the
+            # window's end arrive first; in lockstep the rule makes it zero.
+            behind_s = t0 + self.window_s - min(self.ship_rows[-1, 0], self.auv_rows[-1, 0])
+            if behind_s > 1e-9:
+                self.extrapolated["buffers"] += 1
+                self.extrapolated["max_ms"] = max(self.extrapolated["max_ms"], behind_s * 1e3)
             buf = synthesize_buffer(
                 t0,
                 self.ship_rows,
@@ -152,8 +173,14 @@ class AcquisitionService(Service[AcquisitionConfig]):
         if self.next_t0_s + 2 * self.window_s <= t_s:
             self.next_t0_s = t_s - self.window_s
 
+    def realtime_phase_s(self) -> float:
+        return self.cfg.realtime_lag_s
+
     def status(self) -> dict[str, object]:
-        out: dict[str, object] = {"skipped": dict(self.skipped)}
+        out: dict[str, object] = {
+            "skipped": dict(self.skipped),
+            "extrapolated": dict(self.extrapolated),
+        }
         if self.trace is not None:
             out["trace_pub"] = list(self.trace)
         return out

@@ -1,0 +1,104 @@
+"""The realtime timer's phase: the acquisition publishes its window after the truth has come.
+
+No Zenoh here: the Runner is given a stand-in bus, and a service records when its timer fired.
+The check is one-sided (a timer may be late on a loaded machine, never early), so it does not
+depend on the machine's speed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, ClassVar
+
+import pytest
+
+from services.acquisition.service import AcquisitionConfig, AcquisitionService
+from services.controller.service import ControllerService
+from services.localizer.service import LocalizerService
+from services.modem.service import ModemService
+from services.plant.service import PlantService
+from services.ship.service import ShipService
+from shared import runtime
+from shared.bus import BusConfig
+from shared.config import ConfigError, from_mapping
+from shared.runtime import Outputs, RuntimeConfig, Service
+
+
+class _FakeBus:
+    def __init__(self, cfg: BusConfig, name: str) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.status_extra = None
+        self.flush = None
+        self.next_due = None
+        self.now_s: float | None = None
+
+        class _Counters:
+            deadline_misses = 0
+            extra: dict[str, int] = {}
+
+        self.counters = _Counters()
+
+    def subscribe_direct(self, key: str, tag: str, handler: Any) -> None:
+        pass
+
+    def publisher(self, topic: Any) -> Any:
+        return object()
+
+    def announce(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class _Timed(Service[Any]):
+    NAME = "timed"
+    PHASE_S: ClassVar[float] = 0.03
+    REALTIME_PERIOD_S = 0.02
+
+    def __init__(self, cfg: Any, rt: RuntimeConfig, out: Outputs) -> None:
+        super().__init__(cfg, rt, out)
+        self.fired: list[tuple[int, float]] = []
+
+    def realtime_phase_s(self) -> float:
+        return self.PHASE_S
+
+    def step(self, t_s: float, k: int) -> None:
+        self.fired.append((k, t_s))
+
+
+def test_timer_fires_at_its_phase_never_before(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(runtime, "Bus", _FakeBus)
+    rt = RuntimeConfig(clock="realtime", start="immediately")
+    runner = runtime.Runner(_Timed, None, BusConfig(), rt)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    deadline = time.monotonic() + 10.0
+    svc = runner.service
+    assert isinstance(svc, _Timed)
+    while len(svc.fired) < 5 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    runner.stop.set()
+    th.join(timeout=5.0)
+    assert not th.is_alive()
+    assert len(svc.fired) >= 5
+    for k, t_s in svc.fired:
+        # Step k is due at phase + k periods (epoch = start); late is allowed, early is not.
+        assert t_s >= _Timed.PHASE_S + k * _Timed.REALTIME_PERIOD_S - 1e-6, (k, t_s)
+
+
+def test_acquisition_phase_is_its_configured_lag() -> None:
+    cfg = from_mapping(AcquisitionConfig, {"realtime_lag_s": 0.01}, "test", "service")
+    svc = AcquisitionService(cfg, RuntimeConfig(clock="realtime"), Outputs.__new__(Outputs))
+    assert svc.realtime_phase_s() == 0.01
+    assert AcquisitionConfig().realtime_lag_s == 0.005
+    for cls in (ShipService, PlantService, LocalizerService, ControllerService, ModemService):
+        assert Service.realtime_phase_s is type.__getattribute__(cls, "realtime_phase_s"), cls
+
+
+@pytest.mark.parametrize("bad", [-0.001, 0.05, 0.2, float("nan")])
+def test_acquisition_lag_out_of_range_is_refused(bad: float) -> None:
+    with pytest.raises(ConfigError, match="realtime_lag_s"):
+        from_mapping(AcquisitionConfig, {"realtime_lag_s": bad}, "scenario.yaml", "service")
