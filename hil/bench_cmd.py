@@ -10,9 +10,13 @@ the numbers reached):
   the in-process wall time); ``cpu_s_per_sim_s`` (and ``_mpc``): each process's CPU seconds
   per simulated second (services' own ``cpu_s`` status counters; the launcher's from here);
 * ``hop_us_p50``, ``hop_us_p99``: one-way latency of a 16 KB message between two processes
-  through :class:`shared.bus.Bus` (a TopicPublisher, ``Bus.subscribe`` into the inbox, taken
-  by the main thread), paced every millisecond, beside ``hop_bare_us_p50``/``_p99`` from two
+  through :class:`shared.bus.Bus` (a TopicPublisher, ``Bus.subscribe_direct`` as the services
+  take messages in), paced every millisecond, beside ``hop_bare_us_p50``/``_p99`` from two
   bare zenoh-python processes (``scripts/bench_bare.py hop``) with the same size and pacing;
+* ``ring_bare_ms_per_tick`` and ``rtf_ring_bare``: the messaging floor of a lockstep tick, five
+  bare zenoh-python processes passing a 64 B message round a ring (a tick's five sequential
+  hops: harness -> ship/plant -> acquisition -> localizer -> controller -> harness), and the
+  rtf that floor alone would allow;
 * ``e2e_ms_p50``, ``e2e_ms_p99`` (PD; ``_mpc`` for MPC): in realtime, from the acquisition
   publishing a buffer to the plant taking in the thrust command computed from it
   (``ThrustCommand.fix_seq`` = ``Fix.buffer_seq`` = the buffer's seq, timestamps recorded by
@@ -20,7 +24,11 @@ the numbers reached):
   zenoh-python processes doing only an rfft and a 3x3 product (``scripts/bench_bare.py
   chain``); ``deadline_miss_frac`` (and ``_mpc``): share of control periods whose command
   reached the plant after the next buffer was published (periods without a command, because
-  the fix was invalid, are counted apart in ``e2e_detail``).
+  the fix was invalid, are counted apart in ``e2e_detail``); ``deadline_miss_frac_bare``: the
+  same for the bare chain;
+* ``platform``: the machine's own scheduling noise with no Zenoh and no project code (a process
+  sleeping 1 ms in a loop: gaps over 5 ms per second, longest gap), which bounds every p99 and
+  deadline figure above.
 
 ``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
 lockstep runs, 200 hops, 5 s realtime) for a smoke test. Benchmarks print numbers: nothing
@@ -35,6 +43,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -68,6 +77,14 @@ KEYS = (
     "cpu_s_per_sim_s_mpc",
 )
 """Every key of ``hil bench --json`` that the issue asks for (others give context)."""
+
+CONTEXT_KEYS = (
+    "deadline_miss_frac_bare",
+    "e2e_bare_ms_max",
+    "ring_bare_ms_per_tick",
+    "rtf_ring_bare",
+)
+"""Floors measured in the same run, printed under the targets in the table."""
 
 BARE_SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench_bare.py"
 HOP_TOPIC = Topic(0, "bench_hop", "bench/hop", AcqBuffer, "bench", 1000.0)
@@ -165,18 +182,23 @@ def _role_hop_recv(listen: str, n: int) -> None:
     from shared.bus import Bus, BusConfig
 
     bus = Bus(BusConfig(mode="peer", listen=(listen,)), "bench-recv")
-    bus.subscribe(HOP_TOPIC.key(bus.cfg.prefix, bus.cfg.vehicle), "hop")
-    print("ready", flush=True)
-    lat = []
-    get = bus.inbox.get
+    lat: list[float] = []
+    got_all = threading.Event()
     unpack = HEADER.unpack_from
-    try:
-        for _ in range(n):
-            _tag, payload = get(timeout=30.0)
-            now = time.monotonic()
+
+    def on_message(_tag: str, payload: bytes) -> None:  # as a service's Runner takes it in
+        now = time.monotonic()
+        if len(lat) < n:
             lat.append(now - unpack(payload, 0)[4])  # header t_s = the send time
+            if len(lat) == n:
+                got_all.set()
+
+    bus.subscribe_direct(HOP_TOPIC.key(bus.cfg.prefix, bus.cfg.vehicle), "hop", on_message)
+    print("ready", flush=True)
+    try:
+        got_all.wait(30.0 + n * HOP_PERIOD_S * 5)
     finally:
-        print(json.dumps({"lat_s": lat}), flush=True)
+        print(json.dumps({"lat_s": lat[:n]}), flush=True)
         bus.close()
 
 
@@ -256,6 +278,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     realtime_s = 5.0 if quick else 60.0
     n_hops = 200 if quick else 2000
     bare_chain_s = 5.0 if quick else 30.0
+    stall_s = 3.0 if quick else 10.0
     doc: dict[str, Any] = {
         "quick": quick,
         "machine": {"cpus": os.cpu_count(), "loadavg_start": list(os.getloadavg())},
@@ -295,6 +318,21 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     chain = _bare(["chain", "--duration-s", str(bare_chain_s)], 120 + bare_chain_s * 3)
     doc["e2e_bare_ms_p50"] = chain["chain_ms"]["p50"]
     doc["e2e_bare_ms_p99"] = chain["chain_ms"]["p99"]
+    doc["deadline_miss_frac_bare"] = chain["late_frac"]
+    doc["e2e_bare_ms_max"] = chain["chain_ms"]["max"]
+
+    _progress(progress, f"lockstep messaging floor, five bare processes in a ring, {n_hops} rounds")
+    ring = _bare(["ring", "--hops", "5", "--n", str(n_hops)], 120 + n_hops * 0.02)
+    doc["ring_bare_ms_per_tick"] = ring["round_ms_mean"]
+    doc["rtf_ring_bare"] = 0.05 / (ring["round_ms_mean"] / 1e3)
+
+    _progress(progress, f"platform noise, a process sleeping 1 ms, {stall_s:g} s ...")
+    stall = _bare(["stall", "--duration-s", str(stall_s)], 60 + stall_s * 2)
+    doc["platform"] = {
+        "stalls_over_5ms_per_s": stall["stalls_over_5ms_per_s"],
+        "stall_ms_max": stall["stall_ms_max"],
+        "sleep_1ms_gap_ms_p99": stall["gap_ms"]["p99"],
+    }
 
     for law in laws:
         _progress(progress, f"realtime {law}, {realtime_s:g} s, sense-to-actuate latency ...")
@@ -364,6 +402,17 @@ def table(doc: dict[str, Any]) -> str:
             tgt = f"{op} {lim:.4g}"
             met = "yes" if (v >= lim if op == ">=" else v <= lim) else "NO"
         lines.append(f"  {key:<24} {val:>12}   {tgt:<14} {met}")
+    lines.append("  floors measured in this run:")
+    for key in CONTEXT_KEYS:
+        v = doc.get(key)
+        unit = next((u for k, u in units.items() if k in key), "")
+        lines.append(f"  {key:<24} {'-' if v is None else f'{v:.4g}{unit}':>12}")
+    plat = doc.get("platform") or {}
+    if plat:
+        lines.append(
+            f"  platform (no Zenoh): {plat['stalls_over_5ms_per_s']:.1f} stalls > 5 ms per s, "
+            f"longest {plat['stall_ms_max']:.1f} ms"
+        )
     for key in ("cpu_s_per_sim_s", "cpu_s_per_sim_s_mpc"):
         cpu = doc.get(key) or {}
         lines.append(

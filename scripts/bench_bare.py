@@ -9,13 +9,21 @@ Two measurements, each in separate processes on loopback, peer to peer:
 ``chain`` the floor of the sense-to-actuate path: four processes A -> B -> C -> D. A publishes a
           4 x 500 float64 buffer (16 KB) every ``--period-s``; B does an rfft of it and
           publishes a few floats; C does a 3x3 matrix-vector product and publishes a few floats;
-          D records when it received them. Latency = D's receive time - A's publish time.
+          D records when it received them. Latency = D's receive time - A's publish time;
+          ``late_frac`` is the share of latencies over one period (a missed deadline).
+``ring``  the floor of a lockstep tick: ``--hops`` processes in a ring, each forwarding a 64 B
+          message to the next as soon as it arrives, back to back (no pacing); one round is as
+          many sequential hops as one tick of the emulation needs. Reports the round time.
+``stall`` the platform's own scheduling noise, no Zenoh: one process sleeping 1 ms in a loop;
+          reports how often and how long the gaps exceed 5 ms.
 
 Every process prints one JSON line; the parent (``main``) gathers them and prints one JSON
 object with the percentiles in microseconds (hop) or milliseconds (chain). Usage::
 
     python scripts/bench_bare.py hop --n 2000 --size 16384
     python scripts/bench_bare.py chain --duration-s 10
+    python scripts/bench_bare.py ring --hops 5 --n 2000
+    python scripts/bench_bare.py stall --duration-s 10
 """
 
 from __future__ import annotations
@@ -179,6 +187,47 @@ def role_chain(a: argparse.Namespace) -> None:
     s.close()
 
 
+def role_ring(a: argparse.Namespace) -> None:
+    """Member ``--index`` of the ring: forward ring/i to ring/i+1; member 0 times the rounds."""
+    s = zenoh.open(zconfig([a.listen], a.connects, a.lowlatency))
+    i, n_members = a.index, a.hops
+    sub = s.declare_subscriber(f"bench/ring/{i}")
+    pub = s.declare_publisher(
+        f"bench/ring/{(i + 1) % n_members}", congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    _wait_matching(pub)
+    print("ready", flush=True)
+    body = bytes(64)
+    if i != 0:
+        for _ in range(a.n + 1):
+            pub.put(sub.recv().payload.to_bytes())
+        time.sleep(0.3)
+        s.close()
+        return
+    time.sleep(0.5)  # every member has matched its successor before it said ready
+    rounds: list[float] = []
+    for _ in range(a.n + 1):
+        t = time.perf_counter()
+        pub.put(body)
+        sub.recv()
+        rounds.append(time.perf_counter() - t)
+    print(json.dumps({"round_s": rounds[1:]}), flush=True)
+    s.close()
+
+
+def role_stall(a: argparse.Namespace) -> None:
+    """Sleep 1 ms in a loop for ``--duration-s``; print the gaps."""
+    gaps: list[float] = []
+    t_end = time.monotonic() + a.duration_s
+    last = time.monotonic()
+    while last < t_end:
+        time.sleep(0.001)
+        now = time.monotonic()
+        gaps.append(now - last)
+        last = now
+    print(json.dumps({"gap_s": gaps}), flush=True)
+
+
 # -- orchestration ----------------------------------------------------------------------------
 
 
@@ -273,7 +322,46 @@ def run_chain(n: int, period_s: float, lowlatency: bool) -> dict[str, Any]:
                 p.kill()
                 p.wait()
     lat = np.asarray(res["lat_s"])[min(10, n // 10) :]
-    return {"chain_ms": _percentiles(lat, 1e3), "period_s": period_s}
+    late = float(np.mean(lat > period_s)) if lat.size else float("nan")
+    return {"chain_ms": _percentiles(lat, 1e3), "period_s": period_s, "late_frac": late}
+
+
+def run_ring(hops: int, n: int, lowlatency: bool) -> dict[str, Any]:
+    eps = [f"tcp/127.0.0.1:{_free_port()}" for _ in range(hops)]
+    ll = ["--lowlatency"] if lowlatency else []
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        for i in range(hops):
+            args = ["_ring", "--index", str(i), "--hops", str(hops), "--n", str(n)]
+            args += ["--listen", eps[i], "--connects", eps[(i + 1) % hops], *ll]
+            procs.append(_spawn(args))
+        for p in procs:
+            _wait_ready(p)
+        res = _last_json(procs[0], 60 + n * 0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    rounds = np.asarray(res["round_s"])[min(50, n // 10) :]
+    return {
+        "round_ms": _percentiles(rounds, 1e3),
+        "round_ms_mean": float(rounds.mean() * 1e3) if rounds.size else float("nan"),
+        "hops": hops,
+    }
+
+
+def run_stall(duration_s: float) -> dict[str, Any]:
+    p = _spawn(["_stall", "--duration-s", str(duration_s)])
+    res = _last_json(p, 30 + duration_s * 2)
+    gaps = np.asarray(res["gap_s"])
+    over = gaps[gaps > 0.005]
+    return {
+        "duration_s": duration_s,
+        "gap_ms": _percentiles(gaps, 1e3),
+        "stalls_over_5ms_per_s": float(over.size / duration_s),
+        "stall_ms_max": float(gaps.max() * 1e3) if gaps.size else float("nan"),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -288,6 +376,21 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--duration-s", type=float, default=10.0)
     c.add_argument("--period-s", type=float, default=0.05)
     c.add_argument("--lowlatency", action="store_true")
+    g = sub.add_parser("ring")
+    g.add_argument("--hops", type=int, default=5)
+    g.add_argument("--n", type=int, default=2000)
+    g.add_argument("--lowlatency", action="store_true")
+    t = sub.add_parser("stall")
+    t.add_argument("--duration-s", type=float, default=10.0)
+    r = sub.add_parser("_ring")
+    r.add_argument("--index", type=int, required=True)
+    r.add_argument("--hops", type=int, required=True)
+    r.add_argument("--n", type=int, required=True)
+    r.add_argument("--listen", default="")
+    r.add_argument("--connects", action="append", default=[])
+    r.add_argument("--lowlatency", action="store_true")
+    r = sub.add_parser("_stall")
+    r.add_argument("--duration-s", type=float, required=True)
     for role in ("_hop_recv", "_hop_send"):
         r = sub.add_parser(role)
         r.add_argument("--listen", default="")
@@ -309,6 +412,14 @@ def main(argv: list[str] | None = None) -> int:
     elif a.cmd == "chain":
         n = max(int(a.duration_s / a.period_s), 20)
         print(json.dumps(run_chain(n, a.period_s, a.lowlatency)))
+    elif a.cmd == "ring":
+        print(json.dumps(run_ring(a.hops, a.n, a.lowlatency)))
+    elif a.cmd == "stall":
+        print(json.dumps(run_stall(a.duration_s)))
+    elif a.cmd == "_ring":
+        role_ring(a)
+    elif a.cmd == "_stall":
+        role_stall(a)
     elif a.cmd == "_hop_recv":
         role_hop_recv(a)
     elif a.cmd == "_hop_send":
