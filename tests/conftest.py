@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 from collections.abc import Iterator
@@ -58,10 +59,8 @@ def no_orphans() -> Iterator[None]:
     yield
     left = service_pids()
     for pid in left:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     assert not left, f"service processes left alive: {sorted(left)}"
 
 
@@ -73,3 +72,44 @@ def scenario(name: str = "nominal", **changes: object) -> Scenario:
 @pytest.fixture
 def out_dir(tmp_path: Path) -> Path:
     return tmp_path / "run"
+
+
+class FakeBus:
+    """Stands in for :class:`shared.bus.Bus` in a Runner built without Zenoh: records the keys
+    subscribed to (``instances[-1].subscribed``) and publishes nowhere."""
+
+    instances: list[FakeBus] = []  # noqa: RUF012 - a test-local registry, reset by each test
+
+    class _Counters:
+        def __init__(self) -> None:
+            self.deadline_misses = 0
+            self.extra: dict[str, int] = {}
+
+    def __init__(self, cfg: object, name: str) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.counters = FakeBus._Counters()
+        self.status_extra = None
+        self.flush = None
+        self.next_due = None
+        self.now_s: float | None = None
+        self.subscribed: list[str] = []
+        FakeBus.instances.append(self)
+
+    def subscribe(self, key: str, tag: str, inbox: object = None) -> None:
+        self.subscribed.append(key)
+
+    def subscribe_direct(self, key: str, tag: str, handler: object) -> None:
+        self.subscribed.append(key)
+
+    def publisher(self, topic: object) -> object:
+        return object()
+
+    def put_key(self, key: str, payload: bytes) -> None:
+        pass
+
+    def announce(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass

@@ -23,34 +23,7 @@ from shared import runtime
 from shared.bus import BusConfig
 from shared.config import ConfigError, from_mapping
 from shared.runtime import Outputs, RuntimeConfig, Service
-
-
-class _FakeBus:
-    def __init__(self, cfg: BusConfig, name: str) -> None:
-        self.cfg = cfg
-        self.name = name
-        self.status_extra = None
-        self.flush = None
-        self.next_due = None
-        self.now_s: float | None = None
-
-        class _Counters:
-            deadline_misses = 0
-            extra: dict[str, int] = {}
-
-        self.counters = _Counters()
-
-    def subscribe_direct(self, key: str, tag: str, handler: Any) -> None:
-        pass
-
-    def publisher(self, topic: Any) -> Any:
-        return object()
-
-    def announce(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
+from tests.conftest import FakeBus
 
 
 class _Timed(Service[Any]):
@@ -70,7 +43,7 @@ class _Timed(Service[Any]):
 
 
 def test_timer_fires_at_its_phase_never_before(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runtime, "Bus", _FakeBus)
+    monkeypatch.setattr(runtime, "Bus", FakeBus)
     rt = RuntimeConfig(clock="realtime", start="immediately")
     runner = runtime.Runner(_Timed, None, BusConfig(), rt)
     th = threading.Thread(target=runner.run, daemon=True)

@@ -25,7 +25,7 @@ from hil.results import read_series_csv
 from hil.run_cmd import METRIC_KEYS, execute
 from shared.bus import BusConfig, zenoh_config
 from shared.protocol import SERVICES, TOPICS, AcqBuffer, Fix
-from tests.conftest import scenario, service_pids
+from tests.conftest import FakeBus, scenario, service_pids
 
 pytestmark = pytest.mark.multiproc
 
@@ -203,27 +203,10 @@ def test_localizer_and_controller_never_subscribe_to_truth(monkeypatch: pytest.M
     from shared import runtime
 
     truth_keys = {t.key("hil", "auv1") for t in TOPICS.values() if t.truth}
+    monkeypatch.setattr(runtime, "Bus", FakeBus)
     for cls in (LocalizerService, ControllerService):
         assert not [n for n in cls.INPUTS if TOPICS[n].truth], cls.NAME
-        subscribed: list[str] = []
-
-        class FakeBus:
-            def __init__(self, cfg: BusConfig, name: str) -> None:
-                self.cfg = cfg
-                self.counters = None
-                self.status_extra = None
-                self.flush = None
-
-            def subscribe(self, key: str, tag: str, inbox: Any = None) -> None:
-                subscribed.append(key)
-
-            def subscribe_direct(self, key: str, tag: str, handler: Any) -> None:
-                subscribed.append(key)
-
-            def publisher(self, topic: Any) -> Any:
-                return object()
-
-        monkeypatch.setattr(runtime, "Bus", FakeBus)
         runtime.Runner(cls, cls.CONFIG(), BusConfig(), runtime.RuntimeConfig())
+        subscribed = FakeBus.instances[-1].subscribed
         assert subscribed, cls.NAME
         assert not set(subscribed) & truth_keys, (cls.NAME, subscribed)
