@@ -336,9 +336,8 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
 
     for law in laws:
         _progress(progress, f"realtime {law}, {realtime_s:g} s, sense-to-actuate latency ...")
-        rec, _ = _run(
-            _scenario(law, "realtime", realtime_s), out_dir / f"realtime-{law}", trace=True
-        )
+        sc_rt = _scenario(law, "realtime", realtime_s)
+        rec, _ = _run(sc_rt, out_dir / f"realtime-{law}", trace=True)
         acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
         e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
         sfx = "" if law == "pd" else "_mpc"
@@ -357,6 +356,10 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
                 k: rec.statuses.get("localizer", {}).get(k) for k in ("fixes", "valid", "gated")
             },
             "e2e_ms_max": _pct(lat, 100, 1e3),
+            # Buffers made past the newest truth (the ship's or plant's state came late),
+            # and the emulated DAQ's lag after each window's end (before e2e starts).
+            "acquisition_extrapolated": acq.get("extrapolated"),
+            "acquisition_lag_ms": sc_rt.acquisition.realtime_lag_s * 1e3,
             "timer_deadline_misses": {
                 n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
             },

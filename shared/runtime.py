@@ -200,6 +200,7 @@ class Runner:
         self._expect: dict[str, type[Message]] = {n: TOPICS[n].message for n in service_cls.INPUTS}
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
         self.epoch: float | None = runtime.epoch_monotonic or None
+        self._epoch_from_beacons = self.epoch is None and runtime.start == "first_tick"
         if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
             self.epoch = time.monotonic()
         # In lockstep a service with same-tick upstreams takes tick k from their done(k) (which
@@ -226,6 +227,7 @@ class Runner:
             "tick": self._stepped,
             "clock": self.runtime.clock,
             "cpu_s": time.process_time() - self._cpu0,
+            "epoch_monotonic": self.epoch,
             **self.service.status(),
         }
 
@@ -252,8 +254,13 @@ class Runner:
                 return
             self.bus.counters.received["tick"] += 1
             if self.runtime.clock == "realtime":
-                if self.epoch is None:  # the launcher's first time beacon is t = tick.t_s
-                    self.epoch = time.monotonic() - tick.t_s
+                # The launcher's time beacons (one a second) say "now is t_s": each one that
+                # came faster than any before moves t = 0 to match (a minimum-delay filter),
+                # so one beacon delayed by a stall does not skew this service's clock against
+                # the others' for the whole run (the acquisition's lag is only 5 ms).
+                est = time.monotonic() - tick.t_s
+                if self.epoch is None or (self._epoch_from_beacons and est < self.epoch):
+                    self.epoch = est
                 return
             if self._tick is None or tick.tick > self._tick.tick:
                 self._tick = tick
@@ -383,26 +390,23 @@ class Runner:
         wait = self.stop.wait
         while not self.stop.is_set():
             timeout = 0.2
-            if lockstep:
-                wait(timeout)
-                continue
-            if self.epoch is None:  # realtime, waiting for the harness's first tick
-                wait(0.005)
-                continue
-            with self._lock:
-                if timer:
-                    now = self._now()
-                    if now >= next_due:
-                        self._step(max(now, 0.0), k_rt)
-                        if self.bus.flush is not None:
-                            self.bus.flush(now)
-                        k_rt += 1
-                        next_due = max(next_due + period, 0.0)
-                        if next_due < now - period:  # fell behind: count it, do not burst
-                            self.bus.counters.deadline_misses += 1
-                            next_due = now + period
-                    timeout = min(timeout, max(next_due - self._now(), 0.0))
-                timeout = min(timeout, self._realtime_housekeeping())
+            if not lockstep and self.epoch is not None:
+                with self._lock:
+                    if timer:
+                        now = self._now()
+                        if now >= next_due:
+                            self._step(max(now, 0.0), k_rt)
+                            if self.bus.flush is not None:
+                                self.bus.flush(now)
+                            k_rt += 1
+                            next_due = max(next_due + period, 0.0)
+                            if next_due < now - period:  # fell behind: count it, do not burst
+                                self.bus.counters.deadline_misses += 1
+                                next_due = now + period
+                        timeout = min(timeout, max(next_due - self._now(), 0.0))
+                    timeout = min(timeout, self._realtime_housekeeping())
+            elif not lockstep:
+                timeout = 0.005  # waiting for the harness's first tick, taken on Zenoh's thread
             if timeout > 0:
                 wait(timeout)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -84,6 +85,7 @@ class FakeBus:
         def __init__(self) -> None:
             self.deadline_misses = 0
             self.extra: dict[str, int] = {}
+            self.received: Counter[str] = Counter()
 
     def __init__(self, cfg: object, name: str) -> None:
         self.cfg = cfg
@@ -107,6 +109,9 @@ class FakeBus:
 
     def put_key(self, key: str, payload: bytes) -> None:
         pass
+
+    def reject(self, topic: str, reason: str) -> None:
+        raise AssertionError(f"FakeBus: a message on {topic} was rejected: {reason}")
 
     def announce(self) -> None:
         pass

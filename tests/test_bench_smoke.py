@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.bench_cmd import KEYS, e2e_from_traces, table
+from hil.bench_cmd import CONTEXT_KEYS, KEYS, e2e_from_traces, table
 
 
 def test_e2e_from_traces_pairs_buffers_and_commands() -> None:
@@ -37,7 +37,7 @@ def test_hil_bench_quick_json_prints_every_key(tmp_path: Path, no_orphans: None)
     doc = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(KEYS) <= set(doc), set(KEYS) - set(doc)
     assert doc["quick"] is True
-    for key in KEYS:
+    for key in (*KEYS, *CONTEXT_KEYS):
         if key.startswith("cpu_s_per_sim_s"):
             assert set(doc[key]) >= {
                 "ship",
@@ -52,5 +52,8 @@ def test_hil_bench_quick_json_prints_every_key(tmp_path: Path, no_orphans: None)
             assert doc[key] is not None and 0.0 <= doc[key] <= 1.0
         else:
             assert isinstance(doc[key], float) and doc[key] > 0.0, key
+    plat = doc["platform"]
+    assert plat["stall_ms_max"] > 0.0 and plat["stalls_over_5ms_per_s"] >= 0.0
+    assert doc["e2e_detail"]["acquisition_lag_ms"] == 5.0
     text = table(doc)
-    assert all(k in text for k in KEYS)
+    assert all(k in text for k in (*KEYS, *CONTEXT_KEYS))

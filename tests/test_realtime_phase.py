@@ -1,4 +1,5 @@
-"""The realtime timer's phase: the acquisition publishes its window after the truth has come.
+"""Realtime clocking: the timer's phase (the acquisition publishes its window after the truth
+has come) and the epoch taken from the launcher's time beacons.
 
 No Zenoh here: the Runner is given a stand-in bus, and a service records when its timer fired.
 The check is one-sided (a timer may be late on a loaded machine, never early), so it does not
@@ -22,6 +23,7 @@ from services.ship.service import ShipService
 from shared import runtime
 from shared.bus import BusConfig
 from shared.config import ConfigError, from_mapping
+from shared.protocol import ClockTick
 from shared.runtime import Outputs, RuntimeConfig, Service
 from tests.conftest import FakeBus
 
@@ -75,3 +77,42 @@ def test_acquisition_phase_is_its_configured_lag() -> None:
 def test_acquisition_lag_out_of_range_is_refused(bad: float) -> None:
     with pytest.raises(ConfigError, match="realtime_lag_s"):
         from_mapping(AcquisitionConfig, {"realtime_lag_s": bad}, "scenario.yaml", "service")
+
+
+def _beacon(t_s: float) -> bytes:
+    return ClockTick(seq=1, t_s=t_s, tick=0, dt_s=0.05).encode()
+
+
+def test_epoch_follows_the_fastest_time_beacon(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(runtime, "Bus", FakeBus)
+    runner = runtime.Runner(_Timed, None, BusConfig(), RuntimeConfig(clock="realtime"))
+    assert runner.epoch is None
+    runner._deliver("\x00tick", _beacon(10.0))
+    first = runner.epoch
+    assert first is not None and abs(first - (time.monotonic() - 10.0)) < 1.0
+    # A beacon that says "later" than the first implied: the first had been delayed by ~1 s.
+    runner._deliver("\x00tick", _beacon(11.0))
+    assert runner.epoch is not None and runner.epoch < first - 0.9
+    moved = runner.epoch
+    # A beacon delayed by a stall (it says "earlier") does not move t = 0 back.
+    runner._deliver("\x00tick", _beacon(5.0))
+    assert runner.epoch == moved
+
+
+@pytest.mark.parametrize(
+    "rt",
+    [
+        RuntimeConfig(clock="realtime", start="immediately"),
+        RuntimeConfig(clock="realtime", epoch_monotonic=123.0),
+    ],
+    ids=["start-immediately", "epoch-given"],
+)
+def test_a_given_epoch_is_never_moved_by_beacons(
+    monkeypatch: pytest.MonkeyPatch, rt: RuntimeConfig
+) -> None:
+    monkeypatch.setattr(runtime, "Bus", FakeBus)
+    runner = runtime.Runner(_Timed, None, BusConfig(), rt)
+    before = runner.epoch
+    assert before is not None
+    runner._deliver("\x00tick", _beacon(1e6))
+    assert runner.epoch == before
