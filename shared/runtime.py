@@ -2,7 +2,8 @@
 
 A service is a :class:`Service` subclass: it names the topics it reads and writes, stores what
 it receives in :meth:`Service.on_message`, and produces its outputs in :meth:`Service.step`.
-:class:`Runner` owns the bus and the single main thread that decodes, validates and dispatches.
+:class:`Runner` owns the bus; it decodes, validates and dispatches each message on Zenoh's
+receive thread as it arrives (one lock keeps that and the main thread's realtime timers apart).
 
 Lockstep (the harness is the clock, ``docs/architecture.md``): for tick ``k`` at ``t_k`` a
 service steps once it has the tick and the ``done(k)`` of every service in ``SAME_TICK`` and
@@ -14,8 +15,9 @@ same inputs on every run, whatever the thread timing.
 
 Realtime: ``t`` is the wall clock since the run's epoch (``time.monotonic`` is system-wide).
 A service steps when its ``REALTIME_TRIGGER`` topic delivers a message, or every
-``REALTIME_PERIOD_S`` when it has no trigger (the acquisition device's buffers are the
-heartbeat; the plant integrates on its own 5 ms timer).
+``REALTIME_PERIOD_S`` (offset by :meth:`Service.realtime_phase_s`) when it has no trigger (the
+acquisition device's buffers are the heartbeat; the plant integrates on its own 5 ms timer).
+t = 0 comes from the harness's time beacons, each one that arrived faster than all before it.
 """
 
 from __future__ import annotations

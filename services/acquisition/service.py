@@ -134,8 +134,8 @@ class AcquisitionService(Service[AcquisitionConfig]):
             return
         else:
             # How far the window outruns the truth it is made from (held at its last value
-            # beyond it, synthesize_buffer): in realtime the timer's lag (realtime_lag_s) lets the states of the
-            # window's end arrive first; in lockstep the rule makes it zero.
+            # beyond it, synthesize_buffer): in realtime the timer's lag (realtime_lag_s) lets
+            # the states of the window's end arrive first; in lockstep the rule makes it zero.
             behind_s = t0 + self.window_s - min(self.ship_rows[-1, 0], self.auv_rows[-1, 0])
             if behind_s > 1e-9:
                 self.extrapolated["buffers"] += 1
