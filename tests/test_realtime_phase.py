@@ -70,7 +70,7 @@ def test_acquisition_phase_is_its_configured_lag() -> None:
     assert svc.realtime_phase_s() == 0.01
     assert AcquisitionConfig().realtime_lag_s == 0.005
     for cls in (ShipService, PlantService, LocalizerService, ControllerService, ModemService):
-        assert Service.realtime_phase_s is type.__getattribute__(cls, "realtime_phase_s"), cls
+        assert cls.realtime_phase_s is Service.realtime_phase_s, cls  # no phase of their own
 
 
 @pytest.mark.parametrize("bad", [-0.001, 0.05, 0.2, float("nan")])
