@@ -25,7 +25,8 @@ the numbers reached):
   chain``); ``deadline_miss_frac`` (and ``_mpc``): share of control periods whose command
   reached the plant after the next buffer was published (periods without a command, because
   the fix was invalid, are counted apart in ``e2e_detail``); ``deadline_miss_frac_bare``: the
-  same for the bare chain;
+  same for the bare chain; ``e2e_detail.stages_ms``: the chain cut at the localizer's and the
+  controller's own trace points (three hops, two computations);
 * ``platform``: the machine's own scheduling noise with no Zenoh and no project code (a process
   sleeping 1 ms in a loop: gaps over 5 ms per second, longest gap), which bounds every p99 and
   deadline figure above.
@@ -173,6 +174,51 @@ def e2e_from_traces(
         if t_rx > t_next:
             late += 1
     return {"e2e_s": np.array(lat), "periods": periods, "late": late, "missing": missing}
+
+
+E2E_STAGES = (
+    ("acquisition_to_localizer", "acq_pub", "loc_rx"),
+    ("localizer", "loc_rx", "loc_pub"),
+    ("localizer_to_controller", "loc_pub", "ctrl_rx"),
+    ("controller", "ctrl_rx", "ctrl_pub"),
+    ("controller_to_plant", "ctrl_pub", "plant_rx"),
+)
+"""The sense-to-actuate chain cut at each service's ``HIL_TRACE`` points: three hops (publish
+to the receiving service's handler, decode included) and two computations."""
+
+
+def e2e_stages(points: dict[str, list[tuple[float, int]]], warmup_s: float) -> dict[str, Any]:
+    """Median and p99 of each stage of :data:`E2E_STAGES`, in ms.
+
+    Parameters
+    ----------
+    points : dict
+        For each point name of :data:`E2E_STAGES` (``acq_pub``, ``loc_rx``, ...), the
+        (monotonic s, buffer seq) pairs a service traced; the first pair per seq counts.
+    warmup_s : float
+        Buffers published in the first ``warmup_s`` are left out.
+
+    Returns
+    -------
+    dict
+        ``{stage: {"p50_ms", "p99_ms"}}`` over the buffers that reached every point, and ``n``.
+    """
+    first: dict[str, dict[int, float]] = {}
+    for name, rows in points.items():
+        seen: dict[int, float] = {}
+        for t, seq in rows:
+            seen.setdefault(int(seq), float(t))
+        first[name] = seen
+    pub = first.get("acq_pub", {})
+    if not pub:
+        return {"n": 0}
+    t_start = min(pub.values()) + warmup_s
+    seqs = [q for q, t in pub.items() if t >= t_start and all(q in f for f in first.values())]
+    out: dict[str, Any] = {"n": len(seqs)}
+    for stage, a, b in E2E_STAGES:
+        d = np.array([first[b][q] - first[a][q] for q in seqs])
+        out[stage] = {"p50_ms": _pct(d, 50, 1e3), "p99_ms": _pct(d, 99, 1e3)}
+    return out
 
 
 # -- the hop through shared.bus ---------------------------------------------------------------
@@ -339,7 +385,16 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
         sc_rt = _scenario(law, "realtime", realtime_s)
         rec, _ = _run(sc_rt, out_dir / f"realtime-{law}", trace=True)
         acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
+        loc, ctrl = rec.statuses.get("localizer", {}), rec.statuses.get("controller", {})
         e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
+        points = {
+            "acq_pub": acq.get("trace_pub", []),
+            "loc_rx": loc.get("trace_rx", []),
+            "loc_pub": loc.get("trace_pub", []),
+            "ctrl_rx": ctrl.get("trace_rx", []),
+            "ctrl_pub": ctrl.get("trace_pub", []),
+            "plant_rx": plant.get("trace_rx", []),
+        }
         sfx = "" if law == "pd" else "_mpc"
         lat = e2e["e2e_s"]
         doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
@@ -360,6 +415,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
             # and the emulated DAQ's lag after each window's end (before e2e starts).
             "acquisition_extrapolated": acq.get("extrapolated"),
             "acquisition_lag_ms": sc_rt.acquisition.realtime_lag_s * 1e3,
+            "stages_ms": e2e_stages(points, WARMUP_S),
             "timer_deadline_misses": {
                 n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
             },
@@ -482,4 +538,4 @@ if __name__ == "__main__":
     sys.exit(_main_role(sys.argv[1:]))
 
 
-__all__ = ["KEYS", "e2e_from_traces", "measure", "table"]
+__all__ = ["KEYS", "e2e_from_traces", "e2e_stages", "measure", "table"]

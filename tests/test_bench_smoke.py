@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.bench_cmd import CONTEXT_KEYS, KEYS, e2e_from_traces, table
+from hil.bench_cmd import CONTEXT_KEYS, KEYS, e2e_from_traces, e2e_stages, table
 
 
 def test_e2e_from_traces_pairs_buffers_and_commands() -> None:
@@ -22,6 +22,26 @@ def test_e2e_from_traces_pairs_buffers_and_commands() -> None:
     assert e["periods"] == 7  # buffers 3..9 (10 has no next buffer)
     assert e["missing"] == 1 and e["late"] == 1
     assert np.allclose(sorted(e["e2e_s"]), [0.002] * 5 + [0.07])
+
+
+def test_e2e_stages_cut_the_chain_at_each_trace_point() -> None:
+    # Buffer q published at 10 + 0.05 q; each point a fixed delay later; q = 4 never reaches
+    # the controller (an invalid fix) and is left out; q = 0 is in the warm-up.
+    delays = {"acq_pub": 0.0, "loc_rx": 0.0003, "loc_pub": 0.0009, "ctrl_rx": 0.0012,
+              "ctrl_pub": 0.0013, "plant_rx": 0.0017}
+    points = {
+        name: [(10.0 + 0.05 * q + d, q) for q in range(10) if not (q == 4 and name[0] in "cp")]
+        for name, d in delays.items()
+    }
+    points["ctrl_pub"].append((10.0 + 0.05 * 3 + 0.04, 3))  # a later watchdog repeat of seq 3
+    st = e2e_stages(points, warmup_s=0.01)
+    assert st["n"] == 8
+    expect = {"acquisition_to_localizer": 0.3, "localizer": 0.6, "localizer_to_controller": 0.3,
+              "controller": 0.1, "controller_to_plant": 0.4}
+    for stage, ms in expect.items():
+        assert st[stage]["p50_ms"] == pytest.approx(ms, abs=1e-6), stage
+        assert st[stage]["p99_ms"] == pytest.approx(ms, abs=1e-6), stage
+    assert e2e_stages({"acq_pub": []}, 1.0) == {"n": 0}
 
 
 @pytest.mark.multiproc
@@ -55,5 +75,7 @@ def test_hil_bench_quick_json_prints_every_key(tmp_path: Path, no_orphans: None)
     plat = doc["platform"]
     assert plat["stall_ms_max"] > 0.0 and plat["stalls_over_5ms_per_s"] >= 0.0
     assert doc["e2e_detail"]["acquisition_lag_ms"] == 5.0
+    stages = doc["e2e_detail"]["stages_ms"]
+    assert stages["n"] > 0 and all(stages[s]["p50_ms"] > 0.0 for s in ("localizer", "controller"))
     text = table(doc)
     assert all(k in text for k in (*KEYS, *CONTEXT_KEYS))

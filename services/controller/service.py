@@ -6,6 +6,7 @@ telemetry; never a truth topic.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
@@ -16,7 +17,7 @@ from services.controller.pd import PDGains, pd_control, tau_clip
 from shared.config import require
 from shared.geometry import rotation_2d, wrap_angle
 from shared.protocol import ControlMode, Fix, Message, NavSensors, ShipTelemetry, ThrustCommand
-from shared.runtime import Outputs, RuntimeConfig, Service
+from shared.runtime import Outputs, RuntimeConfig, Service, new_trace
 from shared.vehicle import VehicleParams
 
 
@@ -82,9 +83,13 @@ class ControllerService(Service[ControllerConfig]):
         self.safe = False
         self.mpc = AdaptiveMPC(cfg.mpc, cfg.nominal) if cfg.law == "mpc" else None
         self.counts = {"commands": 0, "watchdog_trips": 0, "mpc_failures": 0, "safe_steps": 0}
+        # With HIL_TRACE: (monotonic s, buffer seq) of each fix taken in and command published.
+        self.trace_rx, self.trace_pub = new_trace(), new_trace()
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, Fix):
+            if self.trace_rx is not None:
+                self.trace_rx.append((time.monotonic(), msg.buffer_seq))
             self.fix, self.new_fix = msg, True
         elif isinstance(msg, NavSensors):
             self.nav = msg
@@ -169,9 +174,13 @@ class ControllerService(Service[ControllerConfig]):
                 tau_yaw_nm=float(tau[2]),
             ),
         )
+        if self.trace_pub is not None:
+            self.trace_pub.append((time.monotonic(), fix_seq))
 
     def status(self) -> dict[str, object]:
         extra: dict[str, object] = dict(self.counts)
+        if self.trace_rx is not None and self.trace_pub is not None:
+            extra["trace_rx"], extra["trace_pub"] = list(self.trace_rx), list(self.trace_pub)
         if self.mpc is not None:
             extra["mpc_setups"] = self.mpc.setup_count
         return extra

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -12,7 +13,7 @@ from services.localizer.kalman import KalmanConfig, KalmanResult, KalmanState, R
 from shared.config import require
 from shared.geometry import rotation_2d
 from shared.protocol import AcqBuffer, Fix, FixReasonCode, Message, NavSensors
-from shared.runtime import Outputs, RuntimeConfig, Service
+from shared.runtime import Outputs, RuntimeConfig, Service, new_trace
 
 
 @dataclass(frozen=True)
@@ -46,11 +47,15 @@ class LocalizerService(Service[LocalizerServiceConfig]):
         self.last_t_s = -np.inf
         self.kf = RelativeKalman(cfg.kalman) if cfg.smoothing else None
         self.counts = {"fixes": 0, "valid": 0, "stale": 0, "out_of_order": 0, "gated": 0}
+        # With HIL_TRACE: (monotonic s, buffer seq) of each buffer taken in and fix published.
+        self.trace_rx, self.trace_pub = new_trace(), new_trace()
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, NavSensors):
             self.nav = msg
         elif isinstance(msg, AcqBuffer):
+            if self.trace_rx is not None:
+                self.trace_rx.append((time.monotonic(), msg.seq))
             if msg.seq <= self.last_seq or msg.t_s <= self.last_t_s:
                 self.counts["out_of_order"] += 1
                 return
@@ -121,6 +126,11 @@ class LocalizerService(Service[LocalizerServiceConfig]):
                 heading_rad=nav.heading_rad,
             ),
         )
+        if self.trace_pub is not None:
+            self.trace_pub.append((time.monotonic(), buf.seq))
 
     def status(self) -> dict[str, object]:
-        return dict(self.counts)
+        out: dict[str, object] = dict(self.counts)
+        if self.trace_rx is not None and self.trace_pub is not None:
+            out["trace_rx"], out["trace_pub"] = list(self.trace_rx), list(self.trace_pub)
+        return out
