@@ -444,6 +444,12 @@ def _targets(doc: dict[str, Any]) -> dict[str, tuple[str, float]]:
     return out
 
 
+def _stage_label(a: str, b: str) -> str:
+    """``acq->loc`` for a hop, ``loc`` for a service's own computation."""
+    x, y = a.split("_")[0], b.split("_")[0]
+    return x if x == y else f"{x}->{y}"
+
+
 def table(doc: dict[str, Any]) -> str:
     """The human-readable summary: each measurement, its target and whether it is met."""
     targets = _targets(doc)
@@ -466,6 +472,11 @@ def table(doc: dict[str, Any]) -> str:
         v = doc.get(key)
         unit = next((u for k, u in units.items() if k in key), "")
         lines.append(f"  {key:<24} {'-' if v is None else f'{v:.4g}{unit}':>12}")
+    for sfx, law in (("", "PD"), ("_mpc", "MPC")):
+        stages = (doc.get(f"e2e_detail{sfx}") or {}).get("stages_ms") or {}
+        if stages.get("n"):
+            parts = [f"{_stage_label(a, b)} {stages[s]['p50_ms']:.2f}" for s, a, b in E2E_STAGES]
+            lines.append(f"  e2e by stage, {law}, median ms: " + ", ".join(parts))
     plat = doc.get("platform") or {}
     if plat:
         lines.append(
