@@ -39,8 +39,8 @@ from services.ship.service import ShipService
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import Supervisor
+from shared.names import SERVICES
 from shared.protocol import (
-    SERVICES,
     TOPICS,
     TOPICS_BY_ID,
     ClockTick,

@@ -40,7 +40,8 @@ import numpy.typing as npt
 from scipy.special import ndtri
 
 from shared.config import ConfigError, from_mapping, require, to_mapping
-from shared.protocol import SERVICES, TOPICS, Topic, control_key
+from shared.names import SERVICES
+from shared.protocol import TOPICS, Topic, control_key
 
 if TYPE_CHECKING:
     import zenoh

@@ -690,7 +690,6 @@ optical channel and the harness may subscribe to them."""
 
 TOPICS_BY_ID: dict[int, Topic] = {t.id: t for t in TOPICS.values()}
 
-SERVICES = ("ship", "plant", "acquisition", "localizer", "controller", "modem")
 
 
 def done_key(prefix: str, vehicle: str, service: str) -> str:

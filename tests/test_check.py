@@ -17,7 +17,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from hil.check_cmd import Expect, check_buffers, check_topic, clock_mode
+from hil.check import Expect, check_buffers, check_topic, clock_mode
 from hil.record import ENCODING
 from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.protocol import TOPICS, AcqBuffer, ClockTick, decode

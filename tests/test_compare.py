@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from hil import compare_cmd
+from hil import compare as compare_lib
 from hil.cli import main
-from hil.run_cmd import METRIC_KEYS
+from hil.run import METRIC_KEYS
 from tests.conftest import scenario
 
 DURATION_S = 12.0
@@ -125,8 +125,8 @@ def test_help_explains_the_outputs(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_disturbance_scenarios_use_the_papers_disturbance_rows() -> None:
     sc = scenario("disturbance")
-    assert compare_cmd.paper_case(sc) == "disturbance"
-    assert compare_cmd.paper_case(scenario("nominal")) == "nominal"
+    assert compare_lib.paper_case(sc) == "disturbance"
+    assert compare_lib.paper_case(scenario("nominal")) == "nominal"
     fake: dict[str, dict[str, Any]] = {
         law: {
             "rmse_x_m": 1.0,
@@ -139,7 +139,7 @@ def test_disturbance_scenarios_use_the_papers_disturbance_rows() -> None:
         }
         for law in ("pd", "mpc")
     }
-    table = compare_cmd.table_iv_markdown(sc, fake)
+    table = compare_lib.table_iv_markdown(sc, fake)
     for number in PAPER_DISTURBED:
         assert number in table
     assert "(disturbances)" in table and "1.628" not in table

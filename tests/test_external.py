@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.protocol import SERVICES
+from shared.names import SERVICES
 from tests.bringup_util import (
     REPO,
     device,

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.fault_cmd import request
+from hil.fault import request
 from hil.launcher import RunOptions, run_scenario
 from hil.results import Series, read_series_csv
-from hil.run_cmd import execute, metrics_document
+from hil.run import execute, metrics_document
 from hil.scenario import Scenario, load_scenario
 from services.modem.core import solve_cone
 from shared.faults import parse_spec

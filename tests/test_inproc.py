@@ -17,9 +17,9 @@ import pytest
 from hil.inproc import LOCKSTEP_ORDER, run_inproc
 from hil.launcher import RECORDED, RunOptions, run_scenario
 from hil.results import SERIES_COLUMNS, build_series
-from hil.run_cmd import apply_cli
+from hil.run import apply_cli
 from hil.scenario import Scenario, load_scenario
-from shared.protocol import SERVICES
+from shared.names import SERVICES
 
 
 def _scenario(law: str, duration_s: float, seed: int, name: str = "nominal") -> Scenario:

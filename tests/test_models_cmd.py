@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-from hil import models_cmd
+from hil import models as models_lib
+from hil.commands import models as models_cmd
 
 KEYS = {
     "lambert_m",
@@ -46,7 +47,7 @@ def _check(c: dict) -> None:
 
 
 def test_derived_constants() -> None:
-    _check(models_cmd.derived_constants())
+    _check(models_lib.derived_constants())
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:

@@ -17,7 +17,7 @@ import pytest
 
 from hil.launcher import RunOptions, RunRecord, run_scenario
 from hil.results import Series
-from hil.run_cmd import metrics_document
+from hil.run import metrics_document
 from hil.scenario import Scenario, builtin_path, load_scenario
 from services.controller.service import ControllerConfig
 from shared.protocol import ControlMode

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared import protocol as P
+from shared import protocol as P  # noqa: N812 (short name used throughout)
 from shared.protocol_doc import generated
 
 RNG = np.random.default_rng(7)
@@ -91,9 +91,9 @@ def test_header_layout_is_documented_layout() -> None:
 def test_truncated_and_extended_are_rejected(cls: type[P.Message]) -> None:
     wire = samples()[cls].encode()
     for cut in (0, 1, 15, 16, len(wire) - 1):
-        with pytest.raises(P.DecodeError, match="truncated|needs|got"):
+        with pytest.raises(P.DecodeError, match=r"truncated|needs|got"):
             P.decode(wire[:cut], cls)
-    with pytest.raises(P.DecodeError, match="trailing|needs|got"):
+    with pytest.raises(P.DecodeError, match=r"trailing|needs|got"):
         P.decode(wire + b"\x00", cls)
 
 

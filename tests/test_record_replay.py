@@ -21,7 +21,7 @@ from hil.record import (
     read_mcap,
     write_messages,
 )
-from hil.replay_cmd import schedule_by_tick
+from hil.replay import schedule_by_tick
 from shared.protocol import AcqBuffer, Done, Fix, decode
 from tests.bringup_util import run_hil
 

@@ -22,9 +22,10 @@ import zenoh
 
 from hil.launcher import RunError, RunOptions, run_scenario
 from hil.results import read_series_csv
-from hil.run_cmd import METRIC_KEYS, execute
+from hil.run import METRIC_KEYS, execute
 from shared.bus import BusConfig, zenoh_config
-from shared.protocol import SERVICES, TOPICS, AcqBuffer, Fix
+from shared.names import SERVICES
+from shared.protocol import TOPICS, AcqBuffer, Fix
 from tests.conftest import FakeBus, scenario, service_pids
 
 pytestmark = pytest.mark.multiproc

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.protocol import SERVICES
+from shared.names import SERVICES
 
 pytestmark = pytest.mark.multiproc
 

@@ -15,7 +15,7 @@ import pytest
 from scipy.io import wavfile
 
 from hil.record import read_mcap
-from hil.run_cmd import execute
+from hil.run import execute
 from services.acquisition.core import AcousticChannelConfig, BeaconParams, synthesize_buffer
 from services.acquisition.service import AcquisitionConfig, AcquisitionService
 from services.acquisition.wav import WavError, WavSource, load_wav, pcm_to_float

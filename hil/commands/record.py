@@ -1,10 +1,4 @@
-"""`hil record FILE.mcap`: record every message of a running emulation (or a device) to MCAP.
-
-``hil run ... --record FILE.mcap`` does the same from inside the run (and adds the scenario to
-the file, so ``hil replay`` can rebuild the run); this command joins a run from outside
-(``--run OUT`` or ``--connect LOCATOR``) for ``--for`` seconds or until Ctrl-C. The file layout
-is described in :mod:`hil.record`.
-"""
+"""`hil record FILE.mcap`: record every message of a running emulation."""
 
 from __future__ import annotations
 
@@ -15,14 +9,14 @@ import threading
 import time
 from pathlib import Path
 
-from hil.join import JoinError, add_target_args, resolve_target
-from hil.record import Recorder
+from hil.commands import COMMANDS
+from hil.commands.common import add_target_args
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "record",
-        help="record every message of a running emulation to an MCAP file",
+        help=COMMANDS["record"],
         description=(
             "Join a running emulation (--run OUT or --connect LOCATOR) and write every "
             "message under PREFIX/VEHICLE/** to FILE.mcap: one channel per key, one schema "
@@ -38,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.join import JoinError, resolve_target
+    from hil.record import Recorder
+
     try:
         target = resolve_target(args)
     except JoinError as exc:

@@ -8,12 +8,8 @@ reason; plus which services hold a liveliness token. Refreshes every second unti
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import queue
-import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -23,11 +19,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hil.join import JoinError, Target, add_target_args, open_session, resolve_target
+from hil.join import Target
 from hil.record import header_seq, message_class_for, split_key
-from shared.protocol import SERVICES, TOPICS, DecodeError, Message, decode
-
-_WINDOW_S = 5.0
+from shared.names import SERVICES
+from shared.protocol import TOPICS, DecodeError, Message, decode
 
 
 @dataclass
@@ -191,49 +186,5 @@ def render(snap: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "monitor",
-        help="live table of a run's topics: rate, jitter, size, gaps, decode errors, alive",
-        description=(
-            "Listen to a running emulation (or a device) and show, per key, the message rate "
-            "and jitter, payload size, sequence gaps, decode errors with the last reason, and "
-            "which services are alive. Refreshes every second until Ctrl-C."
-        ),
-    )
-    p.add_argument("keyexpr", nargs="?", help="what to watch (default: PREFIX/VEHICLE/**)")
-    add_target_args(p)
-    p.add_argument("--once", type=float, metavar="S", help="listen S seconds, print, exit")
-    p.add_argument("--json", action="store_true", help="with --once: print JSON, not a table")
-    p.add_argument(
-        "--window", type=float, default=_WINDOW_S, help="seconds the rate is measured over"
-    )
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        target = resolve_target(args)
-        session = open_session(target)
-    except JoinError as exc:
-        print(f"hil monitor: {exc}", file=sys.stderr)
-        return 2
-    mon = Monitor(session, target, args.keyexpr or f"{target.base}/**")
-    stop = threading.Event()
-    if args.once is None:
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
-    try:
-        if args.once is not None:
-            mon.pump(time.monotonic() + args.once)
-            snap = mon.snapshot(max(args.once, 1e-3))
-            print(json.dumps(snap, indent=1) if args.json else render(snap))
-            return 0
-        tty = sys.stdout.isatty()
-        while not stop.is_set():
-            mon.pump(time.monotonic() + 1.0)
-            text = render(mon.snapshot(args.window))
-            print(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"), flush=True)
-        return 0
-    finally:
-        mon.close()
-        session.close()

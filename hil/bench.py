@@ -38,7 +38,6 @@ here asserts a time.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import os
@@ -52,10 +51,11 @@ from typing import Any, Literal
 import numpy as np
 
 from hil.inproc import run_inproc
-from hil.launcher import RunError, RunOptions, RunRecord, run_scenario
-from hil.run_cmd import apply_cli, default_out
+from hil.launcher import RunOptions, RunRecord, run_scenario
+from hil.run import apply_cli
 from hil.scenario import Scenario, load_scenario
-from shared.protocol import HEADER, SERVICES, AcqBuffer, Topic
+from shared.names import SERVICES
+from shared.protocol import HEADER, AcqBuffer, Topic
 
 KEYS = (
     "rtf_lockstep_pd",
@@ -283,7 +283,7 @@ def _free_port() -> int:
 def measure_hop(n: int) -> dict[str, Any]:
     """One-way latency through shared.bus between two processes (see the module docstring)."""
     ep = f"tcp/127.0.0.1:{_free_port()}"
-    me = [sys.executable, "-m", "hil.bench_cmd"]
+    me = [sys.executable, "-m", "hil.bench"]
     recv = _spawn([*me, "_hop_recv", ep, str(n)])
     send: subprocess.Popen[str] | None = None
     try:
@@ -496,45 +496,12 @@ def table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "bench",
-        help="measure speed and latency of the distributed emulation on this machine",
-        description=(
-            "Run the nominal scenario in-process and as six processes (lockstep, PD and MPC), "
-            "measure a 16 KB hop through the bus and the sense-to-actuate latency in realtime, "
-            "each beside a bare zenoh-python baseline measured in the same run; print a table "
-            "(or one JSON object). The numbers depend on the machine and its load."
-        ),
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.add_argument("--quick", action="store_true", help="short runs (smoke test): 10 s, 200 hops")
-    p.add_argument(
-        "--out", type=Path, help="folder for the runs' logs (default: runs/bench-<time>)"
-    )
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    out = args.out or default_out("bench")
-    try:
-        doc = measure(args.quick, out, progress=not args.json)
-    except (RunError, RuntimeError, subprocess.SubprocessError) as exc:
-        print(f"hil bench: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("hil bench: interrupted; every process has been stopped", file=sys.stderr)
-        return 130
-    if args.json:
-        print(json.dumps(doc))
-    else:
-        print(table(doc))
-        print(f"  logs in {out}/")
-    return 0
 
 
 def _main_role(argv: list[str]) -> int:
-    """``python -m hil.bench_cmd _hop_recv EP N`` / ``_hop_send EP N``: the hop's two ends."""
+    """``python -m hil.bench _hop_recv EP N`` / ``_hop_send EP N``: the hop's two ends."""
     role, endpoint, n = argv[0], argv[1], int(argv[2])
     if role == "_hop_recv":
         _role_hop_recv(endpoint, n)

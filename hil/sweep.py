@@ -20,7 +20,6 @@ interrupted sweep can be continued by running the same command again.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import itertools
 import json
@@ -38,8 +37,8 @@ from typing import Any
 
 import yaml
 
-from hil.scenario import Scenario, load_scenario
-from shared.config import ConfigError, from_mapping, to_mapping
+from hil.scenario import Scenario
+from shared.config import from_mapping, to_mapping
 
 DEFAULT_METRICS = ("time_in_cone_frac", "t_a_s", "loc_rmse_m")
 TABLE_METRICS = (
@@ -481,82 +480,5 @@ def sweep(
     return results
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "sweep",
-        help="run a grid of fault levels x controllers x seeds; tables and a plot",
-        description=(
-            "Run SCENARIO for every value of each --set KEY=V1,V2,... (KEY: a dotted path into "
-            "the scenario, e.g. faults.topics.buffer.drop_p or faults.topics.fix.latency_ms), "
-            "for each controller and seed, each as a full `hil run`; write sweep.csv, "
-            "summary.csv, summary.md and sweep.png into --out."
-        ),
-    )
-    p.add_argument("scenario", help="a YAML file, or a built-in name (nominal, ...)")
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        required=True,
-        metavar="KEY=V1,V2,...",
-        help="a swept parameter (repeat for a product grid; the plot's x axis is the first)",
-    )
-    p.add_argument("--seeds", type=int, default=1, help="seeds per point (default 1)")
-    p.add_argument("--seed0", type=int, help="first seed (default: the scenario's)")
-    p.add_argument("--controller", default="pd", help="pd, mpc or pd,mpc (default pd)")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
-    p.add_argument("--out", type=Path, help="output folder (default runs/sweep-<time>)")
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="runs at a time (default 1; each run is 7 processes, so more than the cores "
-        "only adds contention: see docs/faults.md)",
-    )
-    p.add_argument(
-        "--metrics",
-        default=",".join(DEFAULT_METRICS),
-        help=f"metrics to plot (default {','.join(DEFAULT_METRICS)})",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        base = load_scenario(args.scenario)
-        sets = [parse_set(s) for s in args.sets]
-        laws = [c.strip() for c in args.controller.split(",") if c.strip()]
-        bad = [c for c in laws if c not in ("pd", "mpc")]
-        if bad or not laws:
-            raise ValueError(f"--controller: {', '.join(bad) or 'nothing'} (use pd, mpc)")
-        if args.seeds < 1 or args.jobs < 1:
-            raise ValueError("--seeds and --jobs must be >= 1")
-        seed0 = base.seed if args.seed0 is None else args.seed0
-        metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
-        out = args.out or Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
-        build_grid(base, sets, laws, [seed0], args.duration)  # validate before anything runs
-    except (ValueError, ConfigError) as exc:
-        print(f"hil sweep: {exc}", file=sys.stderr)
-        return 2
-    try:
-        results = sweep(
-            base,
-            sets,
-            out,
-            controllers=laws,
-            seeds=list(range(seed0, seed0 + args.seeds)),
-            duration_s=args.duration,
-            jobs=args.jobs,
-            metrics=metrics,
-            progress=not args.quiet,
-        )
-    except KeyboardInterrupt:
-        print("hil sweep: interrupted; every run has been stopped", file=sys.stderr)
-        return 130
-    failed = [r for r in results if r["status"] != "ok"]
-    print((out / "summary.md").read_text(encoding="utf-8"))
-    print(
-        f"  {len(results)} runs ({len(failed)} failed) in {out}/ (sweep.csv, summary.*, sweep.png)"
-    )
-    return 1 if failed else 0

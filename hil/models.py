@@ -9,8 +9,6 @@ ranges, so a reader can check them against the paper and DESIGN.md in one comman
 
 from __future__ import annotations
 
-import argparse
-import json
 from typing import Any
 
 import numpy as np
@@ -112,37 +110,8 @@ def format_table(constants: dict[str, Any]) -> str:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    """Print the derived constants (one JSON line with ``--json``, else a table); return 0."""
-    constants = derived_constants()
-    if getattr(args, "json", False):
-        print(json.dumps(constants, sort_keys=False))
-    else:
-        print(format_table(constants))
-    return 0
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register the ``models`` subcommand on an ``argparse`` subparsers action.
-
-    Parameters
-    ----------
-    subparsers
-        The object returned by ``ArgumentParser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The ``models`` parser, with ``func=run`` set as its default.
-    """
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "models",
-        help="print constants derived from the paper's model parameters",
-        description=__doc__.splitlines()[0] if __doc__ else None,
-    )
-    parser.add_argument("--json", action="store_true", help="print one JSON line")
-    parser.set_defaults(func=run)
-    return parser
 
 
-__all__ = ["add_parser", "derived_constants", "format_table", "run"]
+__all__ = ["derived_constants", "format_table"]

@@ -1,7 +1,7 @@
 """`hil compare SCENARIO`: the paper's PD-versus-adaptive-MPC study (Section IV, Table IV).
 
 Runs SCENARIO twice as full multi-process runs (exactly what `hil run` does, through
-:func:`hil.run_cmd.execute`), once with the PD law of eq (14) and once with the adaptive MPC of
+:func:`hil.run.execute`), once with the PD law of eq (14) and once with the adaptive MPC of
 eqs (15)-(17), same seed, same start, same ship path, and writes::
 
     DIR/compare.json       {"pd": {...}, "mpc": {...}}: each run's metrics.json document
@@ -20,7 +20,6 @@ impulse, the "with disturbances" ones for a scenario with one.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import subprocess
 import sys
@@ -31,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.launcher import RunError, dump_json
+from hil.launcher import dump_json
 from hil.results import (
     LAW_COLORS as COLORS,
 )
@@ -46,8 +45,8 @@ from hil.results import (
     read_series_csv,
     yaw_error,
 )
-from hil.run_cmd import apply_cli, default_out, execute
-from hil.scenario import Scenario, load_scenario
+from hil.run import apply_cli, execute
+from hil.scenario import Scenario
 
 Law = Literal["pd", "mpc"]
 LAWS: tuple[Law, ...] = ("pd", "mpc")
@@ -406,52 +405,8 @@ def compare(
     return docs, write_outputs(sc, out_dir, docs, runs)
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "compare",
-        help="run a scenario with PD and with adaptive MPC and compare them (Table IV)",
-        description=(
-            "Run SCENARIO twice, each a full multi-process run over Zenoh like `hil run`: "
-            "with the PD law (eq 14) and with the adaptive MPC (eqs 15-17), same seed. Writes "
-            "DIR/compare.json ({'pd': metrics, 'mpc': metrics}, the keys of metrics.json), "
-            "DIR/compare.md (Table IV's shape: RMSE_x, RMSE_y, RMSE_theta, t_a, plus t_b, "
-            "restore time and time in cone, with the paper's numbers beside ours), the "
-            "figures of Figs 11-13 / 14-16 with both controllers on each (states.png, xy.png, "
-            "link_length.png, bitrate.png, pointing.png, and the overview figure.png), and "
-            "each run's own folder DIR/pd and DIR/mpc (metrics.json, series.csv, figure.png, "
-            "logs/). The paper's nominal rows are used for a scenario without a disturbance "
-            "impulse, its 'with disturbances' rows otherwise."
-        ),
-    )
-    p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
-    p.add_argument(
-        "--out", type=Path, help="output folder (default: runs/compare-<scenario>-<time>)"
-    )
-    p.add_argument("--seed", type=int, help="random seed for both runs (default: scenario's)")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
-    p.add_argument("--quiet", action="store_true", help="no per-run progress lines")
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        sc = apply_cli(load_scenario(args.scenario), None, None, args.seed, args.duration)
-    except ValueError as exc:  # ConfigError is a ValueError; so are range checks of overrides
-        print(f"hil compare: bad scenario: {exc}", file=sys.stderr)
-        return 2
-    out: Path = args.out or default_out(f"compare-{sc.name}")
-    try:
-        docs, _ = compare(sc, out, progress=not args.quiet)
-    except RunError as exc:
-        print(f"hil compare: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("hil compare: interrupted; every service has been stopped", file=sys.stderr)
-        return 130
-    print(f"{sc.name}: PD vs adaptive MPC (seed {sc.seed}, {sc.duration_s:g} s), ours and paper")
-    print(summary_text(sc, docs))
-    print(f"  results in {out}/ (compare.json, compare.md, *.png, pd/, mpc/)")
-    return 0
 
 
-__all__: Sequence[str] = ("PAPER_TABLE_IV", "add_parser", "compare", "run")
+__all__: Sequence[str] = ("PAPER_TABLE_IV", "compare")

@@ -11,18 +11,16 @@ change with its simulated and wall time, and the change shows in metrics.json
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from shared.config import ConfigError, from_mapping, to_mapping
-from shared.faults import Impairment, topic_name
+from shared.config import to_mapping
+from shared.faults import Impairment
 from shared.protocol import control_key
 
 
@@ -149,69 +147,5 @@ def render(op: str, replies: list[dict[str, Any]]) -> tuple[str, int]:
     return "\n".join(lines), 0 if applied and not errors else 1
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "fault",
-        help="list, set or clear link impairments of a running emulation",
-        description=(
-            "Change the impairments of a running emulation (see docs/faults.md). Find the run "
-            "with --run OUT (the --out folder of `hil run`, which holds run.json) or "
-            "--connect LOCATOR. Examples: `hil fault --run runs/x list`; "
-            "`hil fault --run runs/x set fix latency_ms=200 jitter_ms=20`; "
-            "`hil fault --run runs/x set buffer drop_p=0.3`; `hil fault --run runs/x clear`."
-        ),
-    )
-    p.add_argument("--run", type=Path, help="output folder of the running `hil run` (run.json)")
-    p.add_argument("--connect", help="Zenoh locator of the run's router, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--prefix", help="key prefix (default: run.json's, else hil)")
-    p.add_argument("--vehicle", help="vehicle name (default: run.json's, else auv1)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
-    p.add_argument("--json", action="store_true", help="print the raw JSON answers")
-    ops = p.add_subparsers(dest="fault_op", metavar="OP")
-    ops.add_parser("list", help="impairments and counters of every topic")
-    s = ops.add_parser("set", help="set the impairment of one topic (replaces what it had)")
-    s.add_argument("topic", help="topic name (fix) or key suffix (loc/fix)")
-    s.add_argument(
-        "fields",
-        nargs="*",
-        metavar="KEY=VALUE",
-        help="impairment fields, e.g. latency_ms=200 drop_p=0.1 burst.p=0.05 "
-        "blackouts=[[30,32]] (see docs/faults.md)",
-    )
-    s.add_argument("--add", action="store_true", help="add to the topic's impairments instead")
-    c = ops.add_parser("clear", help="remove the impairments of one topic, or of all")
-    c.add_argument("topic", nargs="?", help="topic (default: every topic)")
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    op = args.fault_op
-    if op is None:
-        print("hil fault: say list, set or clear (hil fault --help)", file=sys.stderr)
-        return 2
-    req: dict[str, Any] = {"op": op}
-    try:
-        if op in ("set", "clear") and args.topic:
-            req["topic"] = topic_name(args.topic)
-        if op == "set":
-            fields = parse_assignments(args.fields)
-            from_mapping(Impairment, fields, "hil fault set", "")  # refuse it here, clearly
-            req["impairment"] = fields
-            req["add"] = bool(args.add)
-        locator, prefix, vehicle = locate(args.run, args.connect)
-        replies = request(
-            locator,
-            args.prefix or prefix or "hil",
-            args.vehicle or vehicle or "auv1",
-            req,
-            args.timeout,
-        )
-    except (ValueError, ConfigError, FaultCommandError) as exc:
-        print(f"hil fault: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(replies, indent=2))
-        return 0 if replies else 1
-    text, code = render(op, replies)
-    print(text)
-    return code

@@ -21,12 +21,10 @@ reason; the exit status is 1 when any check fails.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import itertools
 import json
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -35,10 +33,10 @@ from typing import Any
 
 import zenoh
 
-from hil.join import JoinError, Target, add_target_args, open_session, resolve_target
+from hil.join import Target
 from shared.bus import query_json
+from shared.names import SERVICES
 from shared.protocol import (
-    SERVICES,
     TOPICS,
     AcqBuffer,
     ClockTick,
@@ -410,64 +408,5 @@ def run_check(
     return checks
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "check",
-        help="check a device (or emulated service) against the protocol: PASS/FAIL per check",
-        description=(
-            "Listen to whatever claims to be service NAME and check each of its output topics: "
-            "every message decodes, rates within tolerance, sequence numbers and timestamps "
-            "monotonic without gaps, and for acquisition buffers the shape, sample rate and "
-            "window continuity. Prints PASS/FAIL per check; exits 1 on any FAIL."
-        ),
-    )
-    p.add_argument("name", choices=SERVICES, help="the service the device claims to be")
-    add_target_args(p)
-    p.add_argument(
-        "--for",
-        dest="listen_s",
-        type=float,
-        default=3.0,
-        metavar="S",
-        help="seconds to listen (default 3)",
-    )
-    p.add_argument("--tolerance", type=float, default=0.1, help="relative rate tolerance")
-    p.add_argument("--channels", type=int, help="expected channels (default: run's, else 4)")
-    p.add_argument("--samples", type=int, help="expected samples per buffer (default 500)")
-    p.add_argument("--fs", type=float, help="expected sample rate, Hz (default 10000)")
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        target = resolve_target(args)
-        session = open_session(target)
-    except JoinError as exc:
-        print(f"hil check: {exc}", file=sys.stderr)
-        return 2
-    try:
-        base = expect_from_run(target.run_dir, Expect())
-        expect = Expect(
-            n_channels=args.channels or base.n_channels,
-            n_samples=args.samples or base.n_samples,
-            fs_hz=args.fs or base.fs_hz,
-            max_age_s=base.max_age_s,
-        )
-        print(
-            f"hil check {args.name}: listening {args.listen_s:g} s on "
-            f"{', '.join(target.connect)} ({target.base})",
-            flush=True,
-        )
-        checks = run_check(session, target, args.name, args.listen_s, args.tolerance, expect)
-    finally:
-        session.close()
-    for c in checks:
-        print(c.line())
-    failed = [c for c in checks if c.ok is False]
-    passed = sum(1 for c in checks if c.ok)
-    verdict = "FAIL" if failed else "PASS"
-    print(
-        f"check {args.name}: {verdict} ({passed} passed, {len(failed)} failed, "
-        f"{len(checks) - passed - len(failed)} skipped)"
-    )
-    return 1 if failed else 0

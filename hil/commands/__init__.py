@@ -1,0 +1,22 @@
+"""One module per ``hil`` verb, imported only when that verb runs.
+
+Each module defines ``add_parser(sub)`` (argparse only: no numpy, no Zenoh) and ``run(args)``,
+which imports the harness library it needs from :mod:`hil` when it is called. The table below
+is what ``hil --help`` lists without importing any of them.
+"""
+
+from __future__ import annotations
+
+COMMANDS: dict[str, str] = {
+    "run": "run a scenario as separate processes over Zenoh",
+    "compare": "run a scenario with PD and with adaptive MPC and compare them (Table IV)",
+    "models": "print constants derived from the paper's model parameters",
+    "fault": "list, set or clear link impairments of a running emulation",
+    "sweep": "run a grid of fault levels x controllers x seeds; tables and a plot",
+    "monitor": "live table of a run's topics: rate, jitter, size, gaps, decode errors, alive",
+    "check": "check a device (or emulated service) against the protocol: PASS/FAIL per check",
+    "record": "record every message of a running emulation to an MCAP file",
+    "replay": "re-run a recording with one service played from the file, and compare",
+    "bench": "measure speed and latency of the distributed emulation on this machine",
+}
+"""Verb -> one-line help, in the order ``hil --help`` lists them."""

@@ -1,0 +1,76 @@
+"""`hil check NAME`: PASS/FAIL checks of a device (or emulated service) on a live run."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hil.commands import COMMANDS
+from hil.commands.common import add_target_args
+from shared.names import SERVICES
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "check",
+        help=COMMANDS["check"],
+        description=(
+            "Listen to whatever claims to be service NAME and check each of its output topics: "
+            "every message decodes, rates within tolerance, sequence numbers and timestamps "
+            "monotonic without gaps, and for acquisition buffers the shape, sample rate and "
+            "window continuity. Prints PASS/FAIL per check; exits 1 on any FAIL."
+        ),
+    )
+    p.add_argument("name", choices=SERVICES, help="the service the device claims to be")
+    add_target_args(p)
+    p.add_argument(
+        "--for",
+        dest="listen_s",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="seconds to listen (default 3)",
+    )
+    p.add_argument("--tolerance", type=float, default=0.1, help="relative rate tolerance")
+    p.add_argument("--channels", type=int, help="expected channels (default: run's, else 4)")
+    p.add_argument("--samples", type=int, help="expected samples per buffer (default 500)")
+    p.add_argument("--fs", type=float, help="expected sample rate, Hz (default 10000)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.check import Expect, expect_from_run, run_check
+    from hil.join import JoinError, open_session, resolve_target
+
+    try:
+        target = resolve_target(args)
+        session = open_session(target)
+    except JoinError as exc:
+        print(f"hil check: {exc}", file=sys.stderr)
+        return 2
+    try:
+        base = expect_from_run(target.run_dir, Expect())
+        expect = Expect(
+            n_channels=args.channels or base.n_channels,
+            n_samples=args.samples or base.n_samples,
+            fs_hz=args.fs or base.fs_hz,
+            max_age_s=base.max_age_s,
+        )
+        print(
+            f"hil check {args.name}: listening {args.listen_s:g} s on "
+            f"{', '.join(target.connect)} ({target.base})",
+            flush=True,
+        )
+        checks = run_check(session, target, args.name, args.listen_s, args.tolerance, expect)
+    finally:
+        session.close()
+    for c in checks:
+        print(c.line())
+    failed = [c for c in checks if c.ok is False]
+    passed = sum(1 for c in checks if c.ok)
+    verdict = "FAIL" if failed else "PASS"
+    print(
+        f"check {args.name}: {verdict} ({passed} passed, {len(failed)} failed, "
+        f"{len(checks) - passed - len(failed)} skipped)"
+    )
+    return 1 if failed else 0

@@ -1,0 +1,9 @@
+"""Names that every layer needs without importing numpy: the services of one vehicle.
+
+Kept apart from :mod:`shared.protocol` so that the command line can offer them as choices (and
+answer ``--help``) without loading the wire codec.
+"""
+
+from __future__ import annotations
+
+SERVICES: tuple[str, ...] = ("ship", "plant", "acquisition", "localizer", "controller", "modem")
