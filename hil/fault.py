@@ -22,6 +22,7 @@ import yaml
 from shared.config import to_mapping
 from shared.faults import Impairment
 from shared.protocol import control_key
+from shared.security import SecurityConfig
 
 
 class FaultCommandError(RuntimeError):
@@ -82,14 +83,23 @@ def locate(run_dir: Path | None, connect: str | None) -> tuple[str, str | None, 
 
 
 def request(
-    locator: str, prefix: str, vehicle: str, req: dict[str, Any], timeout_s: float = 2.0
+    locator: str,
+    prefix: str,
+    vehicle: str,
+    req: dict[str, Any],
+    timeout_s: float = 2.0,
+    security: SecurityConfig | None = None,
 ) -> list[dict[str, Any]]:
-    """Send ``req`` to every service's fault control endpoint; their JSON answers."""
+    """Send ``req`` to every service's fault control endpoint; their JSON answers (a secure
+    run: as the identity of ``security``, which must be the harness: only it may query
+    ``control/*``, docs/security.md)."""
     import zenoh
 
     from shared.bus import BusConfig, query_json, zenoh_config
 
-    cfg = BusConfig(prefix=prefix, vehicle=vehicle, mode="client", connect=(locator,))
+    cfg = BusConfig(
+        prefix=prefix, vehicle=vehicle, mode="client", connect=(locator,), security=security
+    )
     try:
         session = zenoh.open(zenoh_config(cfg))
     except Exception as exc:  # zenoh raises its own error type when nobody listens

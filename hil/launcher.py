@@ -22,9 +22,9 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -52,6 +52,9 @@ from shared.protocol import (
     status_key,
 )
 from shared.runtime import RuntimeConfig, Service, write_service_config
+
+if TYPE_CHECKING:
+    from hil.secure import SecureSet
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +94,10 @@ class RunOptions:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     # Called after the services' status is collected, before anything is stopped.
     before_stop: Callable[[], None] | None = None
+    # --secure (docs/security.md): mutual TLS and access control on every link; keys_dir is
+    # an enrolled key folder (None: an ephemeral set in out_dir/keys).
+    secure: bool = False
+    keys_dir: Path | None = None
 
 
 @dataclass
@@ -145,6 +152,7 @@ class Launcher:
         self._k_issued = -1
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
+        self.secure: SecureSet | None = None
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -183,7 +191,7 @@ class Launcher:
             mode="router",
             listen=self.opts.listen,
         )
-        self.bus = Bus(cfg, "harness")
+        self.bus = Bus(self._identity_bus(cfg, "harness"), "harness")
         all_locs = session_locators(self.bus.session)
         locs = [loc for loc in all_locs if "127.0.0.1" in loc] or all_locs
         if not locs:
@@ -232,6 +240,37 @@ class Launcher:
         assert self._tick_pub is not None
         self._k_issued = k
         self._tick_pub.publish(ClockTick(seq=0, t_s=k * self.sc.dt_s, tick=k, dt_s=self.sc.dt_s))
+
+    def _prepare_security(self) -> None:
+        """--secure: the run's keys and access-control file (hil/secure.py)."""
+        from hil.keys import KeysError
+        from hil.secure import prepare, service_specs
+
+        try:
+            self.secure = prepare(
+                self.opts.out_dir,
+                service_specs(),
+                self.opts.prefix,
+                self.opts.vehicle,
+                self.opts.keys_dir,
+                self.opts.listen,
+            )
+        except KeysError as exc:
+            raise RunError(f"--secure: {exc}") from None
+
+    def _identity_bus(self, bus: BusConfig, name: str) -> BusConfig:
+        """``bus`` as identity ``name`` of a secure run (tls/ endpoints, its certificate and
+        the policy); unchanged without --secure."""
+        if self.secure is None:
+            return bus
+        from shared.security import as_tls
+
+        return replace(
+            bus,
+            connect=tuple(as_tls(e) for e in bus.connect),
+            listen=tuple(as_tls(e) for e in bus.listen),
+            security=self.secure.config(name),
+        )
 
     def _service_config(self, name: str) -> Any:
         return getattr(self.sc, name)
@@ -287,7 +326,11 @@ class Launcher:
             )
             path = cfg_dir / f"{name}.json"
             write_service_config(
-                path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
+                path,
+                self._service_config(name),
+                self._identity_bus(bus, name),
+                runtime,
+                to_mapping(self.sc.faults),
             )
             if name in self.opts.external:
                 continue
@@ -566,7 +609,7 @@ class Launcher:
         )
         n_restart = self.supervisor.restarts[name] + 1
         path = self.opts.out_dir / "config" / f"{name}.restart{n_restart}.json"
-        bus = self._service_bus(self.locator)
+        bus = self._identity_bus(self._service_bus(self.locator), name)
         write_service_config(
             path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
         )
@@ -597,6 +640,18 @@ class Launcher:
             f"  restarted {name} at t = {t_s:.2f} s (tick {k}, pid {proc.pid}, up after "
             f"{time.monotonic() - t_spawn:.1f} s wall{waited})"
         )
+
+    def _secure_info(self) -> dict[str, Any]:
+        """What run.json says about --secure: the tools join with a certificate from ``keys``
+        and enforce the policy in ``acl`` (docs/security.md)."""
+        if self.secure is None:
+            return {"secure": False}
+        return {
+            "secure": True,
+            "keys": str(self.secure.keys_dir.resolve()),
+            "acl": str(self.secure.acl.resolve()),
+            "ephemeral_keys": self.secure.ephemeral,
+        }
 
     # -- stop ---------------------------------------------------------------------------------
     def _collect_status(self) -> dict[str, dict[str, Any]]:
@@ -629,6 +684,8 @@ class Launcher:
         self.opts.out_dir.mkdir(parents=True, exist_ok=True)
         time.monotonic()
         try:
+            if self.opts.secure:
+                self._prepare_security()
             locator = self._open_router()
             self.locator = locator
             # For devices and tools that join the run (hil monitor/check/record, a DAQ).
@@ -641,6 +698,7 @@ class Launcher:
                     "clock": self.sc.clock,
                     "external": list(self.opts.external),
                     "pid": os.getpid(),
+                    **self._secure_info(),
                 },
             )
             self._spawn(locator, 0.0)

@@ -54,6 +54,7 @@ from shared.protocol import (
     decode,
 )
 from shared.protocol_doc import message_table
+from shared.security import SecurityConfig
 
 ENCODING = "hil-binary-v1"
 """Schema and message encoding name of this project's binary format, protocol version 1."""
@@ -200,6 +201,8 @@ class Recorder:
         Extra entries of the ``run`` metadata record (e.g. ``scenario`` as JSON).
     key_expr : str, optional
         What to record instead of ``prefix/vehicle/**``.
+    security : SecurityConfig, optional
+        A secure run: the recorder's certificate (docs/security.md).
     """
 
     def __init__(
@@ -210,8 +213,10 @@ class Recorder:
         vehicle: str = "auv1",
         metadata: dict[str, str] | None = None,
         key_expr: str | None = None,
+        security: SecurityConfig | None = None,
     ) -> None:
         self.path = Path(path)
+        self.security = security
         self.connect = tuple(connect)
         self.prefix = prefix
         self.vehicle = vehicle
@@ -242,7 +247,13 @@ class Recorder:
         self._log = McapLog(self._stream)
         self._log.metadata("run", self.meta)
         # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
-        cfg = BusConfig(prefix=self.prefix, vehicle=self.vehicle, mode="peer", connect=self.connect)
+        cfg = BusConfig(
+            prefix=self.prefix,
+            vehicle=self.vehicle,
+            mode="peer",
+            connect=self.connect,
+            security=self.security,
+        )
         self._session = zenoh.open(zenoh_config(cfg))
         deadline = time.monotonic() + 3.0
         info = self._session.info
@@ -558,7 +569,13 @@ def recording_run(
     meta = dict(metadata or {})
 
     def on_ready(locator: str) -> None:
-        rec = Recorder(path, (locator,), opts.prefix, opts.vehicle, metadata=meta)
+        from hil.join import read_run_json, target_security
+
+        # A secure run: join with the record identity from the run's keys (run.json).
+        security = target_security(read_run_json(opts.out_dir), None, "record")
+        rec = Recorder(
+            path, (locator,), opts.prefix, opts.vehicle, metadata=meta, security=security
+        )
         rec.start()
         holder.append(rec)
         if opts.on_ready is not None:

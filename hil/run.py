@@ -163,14 +163,20 @@ def execute(
     wait_s: float | None = None,
     record: Path | None = None,
     listen: tuple[str, ...] = (),
+    secure: bool = False,
+    keys: Path | None = None,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
-    with ``record``, every message of the run to that MCAP file (hil/record.py)."""
+    with ``record``, every message of the run to that MCAP file (hil/record.py); ``secure``:
+    mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
+    (docs/security.md)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
+    if secure:
+        opts = replace(opts, secure=True, keys_dir=keys)
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     with recording_run(record, opts, meta) as rec_opts:
         rec = run_scenario(sc, rec_opts)

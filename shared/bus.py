@@ -34,6 +34,7 @@ from shared.protocol import (
     alive_key,
     status_key,
 )
+from shared.security import SecurityConfig, insecure_endpoints, tls_settings
 
 log = logging.getLogger(__name__)
 
@@ -52,12 +53,17 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     lowlatency: bool = False
+    # --secure (docs/security.md): mutual TLS with these files and the access-control policy.
+    security: SecurityConfig | None = None
 
     def __post_init__(self) -> None:
         require(bool(self.prefix) and "/" not in self.prefix, "prefix", "one non-empty chunk")
         require(bool(self.vehicle) and "/" not in self.vehicle, "vehicle", "one non-empty chunk")
         for ep in (*self.connect, *self.listen):
             require("/" in ep, "endpoints", f"{ep!r} is not a locator like tcp/127.0.0.1:7447")
+        if self.security is not None:
+            bad = insecure_endpoints((*self.connect, *self.listen))
+            require(not bad, "endpoints", f"{', '.join(bad)}: a secure session uses tls/ only")
 
 
 ZENOH_RUNTIME_DEFAULT = (
@@ -86,7 +92,28 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     if cfg.lowlatency:
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
+    if cfg.security is not None:
+        secure_zenoh_config(c, cfg.security)
     return c
+
+
+def secure_zenoh_config(c: zenoh.Config, sec: SecurityConfig) -> None:
+    """Mutual TLS with ``sec``'s files and, when ``sec.acl`` names one, the access-control
+    policy (shared/security.py). A missing or unreadable file stops here with its name."""
+    for name in ("ca", "cert", "key", *(("acl",) if sec.acl else ())):
+        path = getattr(sec, name)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"--secure: the {name} file {path} does not exist")
+    for key, value in tls_settings(sec).items():
+        c.insert_json5(key, json.dumps(value))
+    if sec.acl:
+        with open(sec.acl, encoding="utf-8") as f:
+            text = f.read()
+        try:
+            json.loads(text)
+        except ValueError as exc:
+            raise ValueError(f"--secure: {sec.acl} is not valid JSON: {exc}") from None
+        c.insert_json5("access_control", text)
 
 
 def session_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:

@@ -460,6 +460,13 @@ def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
         default=env("HIL_START"),
         help="realtime: take t = 0 from the harness's first tick, or start at once [HIL_START]",
     )
+    p.add_argument(
+        "--keys",
+        default=env("HIL_KEYS"),
+        metavar="DIR",
+        help="--secure: mutual TLS with DIR/ca.pem and DIR/NAME.pem + DIR/NAME.key, enforcing "
+        "DIR/acl.json (made by `hil keys init`); every endpoint must be tls/ [HIL_KEYS]",
+    )
     p.add_argument("--prefix", default=env("HIL_PREFIX"), help="key prefix [HIL_PREFIX]")
     p.add_argument("--vehicle", default=env("HIL_VEHICLE"), help="vehicle id [HIL_VEHICLE]")
     seed = env("HIL_SEED")
@@ -509,6 +516,8 @@ def service_main(
             bus_data["prefix"] = args.prefix
         if args.vehicle:
             bus_data["vehicle"] = args.vehicle
+        if args.keys:
+            bus_data["security"] = keys_security(args.keys, service_cls.NAME)
         rt_data = dict(data.get("runtime") or {})
         if args.clock:
             rt_data["clock"] = args.clock
@@ -561,6 +570,18 @@ def service_main(
         runner.close()
     log.info("%s stopped", service_cls.NAME)
     return 0
+
+
+def keys_security(keys_dir: str, name: str) -> dict[str, str]:
+    """The ``bus.security`` section for identity ``name`` from a key folder (``--keys``)."""
+    d = Path(keys_dir)
+    acl = d / "acl.json"
+    return {
+        "ca": str(d / "ca.pem"),
+        "cert": str(d / f"{name}.pem"),
+        "key": str(d / f"{name}.key"),
+        "acl": str(acl) if acl.is_file() else "",
+    }
 
 
 def write_service_config(

@@ -18,5 +18,6 @@ COMMANDS: dict[str, str] = {
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
     "bench": "measure speed and latency of the distributed emulation on this machine",
+    "keys": "make certificates and the access-control policy for --secure runs",
 }
 """Verb -> one-line help, in the order ``hil --help`` lists them."""

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.join import JoinError, open_session, resolve_target
 
     try:
-        target = resolve_target(args)
+        target = resolve_target(args, "check")
         session = open_session(target)
     except JoinError as exc:
         print(f"hil check: {exc}", file=sys.stderr)

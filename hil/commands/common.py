@@ -21,3 +21,14 @@ def add_target_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--prefix", help="key prefix (default: the run's, else hil)")
     g.add_argument("--vehicle", help="vehicle id (default: the run's, else auv1)")
+    g.add_argument(
+        "--keys",
+        type=Path,
+        metavar="DIR",
+        help="a secure run's key folder (default: the one in OUT/run.json); see docs/security.md",
+    )
+    g.add_argument(
+        "--identity",
+        metavar="NAME",
+        help="secure run: join with DIR/NAME.pem (default: this tool's own read-only identity)",
+    )

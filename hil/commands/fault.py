@@ -27,6 +27,18 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--connect", help="Zenoh locator of the run's router, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--prefix", help="key prefix (default: run.json's, else hil)")
     p.add_argument("--vehicle", help="vehicle name (default: run.json's, else auv1)")
+    p.add_argument(
+        "--keys",
+        type=Path,
+        metavar="DIR",
+        help="a secure run's key folder (default: the one in OUT/run.json); docs/security.md",
+    )
+    p.add_argument(
+        "--identity",
+        default="harness",
+        metavar="NAME",
+        help="secure run: the identity to act as (default harness: only it may change faults)",
+    )
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
     p.add_argument("--json", action="store_true", help="print the raw JSON answers")
     ops = p.add_subparsers(dest="fault_op", metavar="OP")
@@ -48,8 +60,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 def run(args: argparse.Namespace) -> int:
     from hil.fault import FaultCommandError, locate, parse_assignments, render, request
+    from hil.join import JoinError, read_run_json, target_security
     from shared.config import ConfigError, from_mapping
     from shared.faults import Impairment, topic_name
+    from shared.security import as_tls
 
     op = args.fault_op
     if op is None:
@@ -65,14 +79,17 @@ def run(args: argparse.Namespace) -> int:
             req["impairment"] = fields
             req["add"] = bool(args.add)
         locator, prefix, vehicle = locate(args.run, args.connect)
+        info = read_run_json(args.run) if args.run is not None else {}
+        security = target_security(info, args.keys, args.identity)
         replies = request(
-            locator,
+            as_tls(locator) if security is not None else locator,
             args.prefix or prefix or "hil",
             args.vehicle or vehicle or "auv1",
             req,
             args.timeout,
+            security,
         )
-    except (ValueError, ConfigError, FaultCommandError) as exc:
+    except (ValueError, ConfigError, FaultCommandError, JoinError) as exc:
         print(f"hil fault: {exc}", file=sys.stderr)
         return 2
     if args.json:

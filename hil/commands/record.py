@@ -36,13 +36,19 @@ def run(args: argparse.Namespace) -> int:
     from hil.record import Recorder
 
     try:
-        target = resolve_target(args)
+        target = resolve_target(args, "record")
     except JoinError as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return 2
     meta = {"clock": target.clock or "", "recorded_by": "hil record"}
     rec = Recorder(
-        args.file, target.connect, target.prefix, target.vehicle, meta, key_expr=args.keyexpr
+        args.file,
+        target.connect,
+        target.prefix,
+        target.vehicle,
+        meta,
+        key_expr=args.keyexpr,
+        security=target.security,
     )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -43,9 +43,44 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=[],
         metavar="LOCATOR",
         help="where the run's router listens (default tcp/127.0.0.1:<free port>), e.g. "
-        "tcp/<this host's lab address>:7447 for devices on a lab network",
+        "tcp/<this host's lab address>:7447 for devices on a lab network (turns on --secure)",
+    )
+    p.add_argument(
+        "--secure",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="mutual TLS on every link and access control generated from the topic table: "
+        "only certified identities connect, each may put only its own outputs (default: on "
+        "when --listen reaches beyond loopback or --keys is given; docs/security.md)",
+    )
+    p.add_argument(
+        "--keys",
+        type=Path,
+        metavar="DIR",
+        help="--secure with an enrolled key folder (`hil keys init DIR`); default: a fresh "
+        "set in OUT/keys/",
     )
     p.set_defaults(func=run)
+
+
+def decide_secure(flag: bool | None, listen: tuple[str, ...], keys: Path | None) -> bool:
+    """--secure as given, else on whenever the router listens beyond loopback (a lab network:
+    anyone there could otherwise steer the vehicle) or an enrolled key folder is given."""
+    if flag is not None:
+        if not flag and listen:
+            from shared.security import beyond_loopback
+
+            wide = beyond_loopback(listen)
+            if wide:
+                print(
+                    f"hil run: warning: --no-secure while listening on {', '.join(wide)}: "
+                    "anyone who can reach it can steer the vehicle",
+                    file=sys.stderr,
+                )
+        return flag
+    from shared.security import beyond_loopback
+
+    return bool(beyond_loopback(listen)) or keys is not None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -72,6 +107,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_out(sc.name)
+    secure = decide_secure(args.secure, tuple(args.listen), args.keys)
+    if args.keys is not None and not secure:
+        print("hil run: --keys needs --secure (turned off by --no-secure)", file=sys.stderr)
+        return 2
     try:
         doc = execute(
             sc,
@@ -81,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
             wait_s=args.wait,
             record=args.record,
             listen=tuple(args.listen),
+            secure=secure,
+            keys=args.keys,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
@@ -88,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("hil run: interrupted; every service has been stopped", file=sys.stderr)
         return 130
+    if secure:
+        print(f"  --secure: mutual TLS and access control (policy in {out}/acl.json)")
     print(summary_table(doc))
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
     if args.record:
