@@ -273,9 +273,11 @@ def access_control(roles: Iterable[Role], prefix: str, vehicle: str) -> dict[str
     }
 
 
-def allowed(acl: Mapping[str, Any], identity: str, message: str, key: str) -> bool:
-    """Whether ``acl`` lets ``identity`` send ``message`` on the concrete ``key`` (no
-    wildcards in ``key``): a pure re-reading of the policy, for tests and ``hil keys``."""
+def allowed(
+    acl: Mapping[str, Any], identity: str, message: str, key: str, flow: str = "ingress"
+) -> bool:
+    """Whether a node enforcing ``acl`` accepts ``message`` on ``key`` from ``identity``
+    (``flow="egress"``: sends it to them): a pure re-reading of the policy, for tests."""
     subject_ids = {
         s["id"] for s in acl.get("subjects", ()) if identity in s.get("cert_common_names", ())
     }
@@ -284,6 +286,8 @@ def allowed(acl: Mapping[str, Any], identity: str, message: str, key: str) -> bo
     }
     for rule in acl.get("rules", ()):
         if rule["id"] not in rule_ids or message not in rule["messages"]:
+            continue
+        if flow not in rule.get("flows", ("ingress", "egress")):
             continue
         if any(key_matches(k, key) for k in rule["key_exprs"]):
             return rule["permission"] == "allow"
