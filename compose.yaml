@@ -1,15 +1,23 @@
 # The emulator as containers: a Zenoh router (the eclipse/zenoh image) and one container per
 # service, all built from the project's Dockerfile and configured by environment variables
 # (see `python -m services.<name> --help`). Realtime clock: every service starts at once.
-#   docker compose up --build        # then, from the host: hil monitor --connect tcp/127.0.0.1:7447
-# To replace a service by a real device, remove (or scale to 0) its container and point the
-# device at tcp/<host>:7447.
+# Secure by default (docs/security.md): every link is mutual TLS and the router and each
+# service enforce the access-control policy generated from the topic table. Make the keys
+# first (the router's certificate must name the host `zenoh` the services dial):
+#   hil keys init keys --host zenoh  # ca.pem, NAME.pem + NAME.key, acl.json, zenohd.json5
+#   docker compose up --build        # then, from the host:
+#   hil monitor --connect tls/localhost:7447 --keys keys
+# To replace a service by a real device, remove (or scale to 0) its container, enrol the device
+# (`hil keys add NAME --keys keys`, or give it keys/NAME.pem + NAME.key + ca.pem) and point it at
+# tls/<host>:7447.
 x-service: &service
   build: .
   depends_on: [zenoh]
   restart: on-failure
+  volumes: ["./keys:/keys:ro"]
   environment: &env
-    HIL_CONNECT: tcp/zenoh:7447
+    HIL_CONNECT: tls/zenoh:7447
+    HIL_KEYS: /keys
     HIL_MODE: client
     HIL_CLOCK: realtime
     HIL_START: immediately
@@ -18,7 +26,8 @@ x-service: &service
 services:
   zenoh:
     image: eclipse/zenoh:1.10.2  # the same release as the eclipse-zenoh Python package
-    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["-c", "/keys/zenohd.json5"]  # tls/0.0.0.0:7447, mTLS, the policy (hil keys)
+    volumes: ["./keys:/keys:ro"]
     ports: ["127.0.0.1:7447:7447"]
   ship:
     <<: *service

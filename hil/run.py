@@ -183,6 +183,7 @@ def execute(
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
+    doc["secure"] = secure  # mutual TLS and access control (docs/security.md)
     dump_json(out_dir / "metrics.json", doc)
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(

@@ -23,6 +23,7 @@ from shared.security import (
     all_identities,
     beyond_loopback,
     run_roles,
+    tls_settings,
 )
 
 
@@ -72,6 +73,26 @@ def write_policy(path: Path, acl: dict[str, object]) -> None:
         path.write_text(json.dumps(acl, indent=1) + "\n", encoding="utf-8")
     except OSError as exc:
         raise KeysError(f"cannot write {path}: {exc}") from None
+
+
+def router_config(
+    acl: dict[str, object],
+    mount: str = "/keys",
+    identity: str = "harness",
+    listen: Sequence[str] = ("tls/0.0.0.0:7447",),
+) -> dict[str, object]:
+    """A zenohd configuration for a router of its own (compose.yaml's ``zenoh`` container):
+    mutual TLS with ``mount``/``identity``.pem and the access-control policy ``acl``. The
+    router forwards what others send, so it holds the harness identity by default."""
+    sec = SecurityConfig(f"{mount}/ca.pem", f"{mount}/{identity}.pem", f"{mount}/{identity}.key")
+    tls = {k.rsplit("/", 1)[-1]: v for k, v in tls_settings(sec).items()}
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": tls}},
+        "access_control": acl,
+    }
 
 
 def listen_hosts(endpoints: Iterable[str]) -> list[str]:

@@ -10,6 +10,9 @@ the services' listeners) straight to the services.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +32,7 @@ from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import TOPICS, ClockTick, Done, ShipTelemetry, ThrustCommand, done_key
 from shared.security import SecurityConfig
+from tests.bringup_util import stop
 from tests.conftest import scenario
 
 pytestmark = pytest.mark.multiproc
@@ -269,3 +273,74 @@ def test_secure_lockstep_run_is_byte_identical_with_an_intruder(
     assert rec_b.statuses["plant"]["received_by_topic"]["thrust"] == len(rec_b.messages["thrust"])
     for name in SERVICES:
         assert rec_b.statuses[name]["rejected"] == 0, rec_b.statuses[name]
+
+
+def test_zenohd_config_from_hil_keys_makes_a_secure_router(tmp_path: Path) -> None:
+    """compose.yaml's router reads DIR/zenohd.json5 (paths under /keys): the same file, with
+    the folder where it really is and a loopback port, gives a router that enforces it."""
+    from hil.cli import main
+
+    d = tmp_path / "keys"
+    assert main(["keys", "init", str(d)]) == 0
+    conf = json.loads((d / "zenohd.json5").read_text().replace('"/keys/', f'"{d}/'))
+    assert conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    conf["listen"]["endpoints"] = ["tls/127.0.0.1:0"]
+    conf["adminspace"] = {"enabled": True}
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    sessions = [router]
+    try:
+        locator = next(x for x in session_locators(router) if "127.0.0.1" in x)
+        got: list[bytes] = []
+        router.declare_subscriber(f"{P}/{V}/**", lambda s: got.append(s.payload.to_bytes()))
+        acl = d / "acl.json"
+        monitor = _open("client", (locator,), security=_sec(d, "monitor", acl))
+        plant = _open("client", (locator,), security=_sec(d, "plant", acl))
+        sessions += [monitor, plant]
+        nav = TOPICS["nav"].key(P, V)
+        monitor.put(nav, b"forged")
+        plant.put(nav, b"real")
+        assert _wait_for(lambda: b"real" in got, 20), got
+        time.sleep(0.3)
+        assert b"forged" not in got
+        # A service container: `python -m services.ship` with HIL_KEYS, as compose.yaml runs it.
+        telemetry: list[str] = []
+        router.declare_subscriber(
+            TOPICS["telemetry"].key(P, V), lambda s: telemetry.append(str(s.key_expr))
+        )
+        env = {
+            **os.environ,
+            "HIL_KEYS": str(d),
+            "HIL_CONNECT": locator,
+            "HIL_MODE": "client",
+            "HIL_CLOCK": "realtime",
+            "HIL_START": "immediately",
+        }
+        with open(tmp_path / "ship.log", "wb") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "services.ship"],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+            )
+        try:
+            assert _wait_for(lambda: bool(telemetry) or proc.poll() is not None, 60), (
+                tmp_path / "ship.log"
+            ).read_text()
+            assert telemetry, (tmp_path / "ship.log").read_text()
+        finally:
+            stop(proc)
+        # Without the keys the same service cannot even start its session.
+        plain = {**env, "HIL_KEYS": "", "HIL_CONNECT": "tcp/" + locator.split("/", 1)[1]}
+        out = subprocess.run(
+            [sys.executable, "-m", "services.ship"],
+            env=plain,
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert out.returncode != 0 and "cannot start" in out.stderr, out.stderr
+    finally:
+        for s in reversed(sessions):
+            s.close()

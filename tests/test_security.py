@@ -249,3 +249,37 @@ def test_prepare_makes_ephemeral_keys_or_checks_an_enrolled_set(tmp_path: Path) 
     (enrolled / "localizer.key").unlink()
     with pytest.raises(KeysError, match=r"localizer\.key is missing"):
         prepare(tmp_path / "b", specs, P, V, keys_dir=enrolled)
+
+
+# -- the command line -------------------------------------------------------------------------
+
+
+def test_secure_turns_on_beyond_loopback_or_with_keys() -> None:
+    from hil.commands.run import decide_secure
+
+    assert decide_secure(None, (), None) is False
+    assert decide_secure(None, ("tcp/127.0.0.1:7447",), None) is False
+    assert decide_secure(None, ("tcp/10.0.0.5:7447",), None) is True
+    assert decide_secure(None, (), Path("keys")) is True
+    assert decide_secure(True, (), None) is True
+    assert decide_secure(False, ("tcp/10.0.0.5:7447",), None) is False  # with a warning
+
+
+def test_hil_keys_init_add_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.cli import main
+
+    d = tmp_path / "k"
+    assert main(["keys", "init", str(d), "--name", "dvl7", "--host", "10.0.0.5"]) == 0
+    assert (d / "dvl7.pem").is_file() and (d / "acl.json").is_file()
+    assert main(["keys", "init", str(d)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["keys", "add", "sonar", "--keys", str(d)]) == 0
+    acl = json.loads((d / "acl.json").read_text())
+    assert allowed(acl, "sonar", "declare_subscriber", key("nav"))  # enrolled: read-only
+    assert not allowed(acl, "sonar", "put", key("nav"))
+    assert main(["keys", "add", "bad/name", "--keys", str(d)]) == 2
+    assert "identity name" in capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["keys", "policy", "--vehicle", "auv2"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert allowed(printed, "plant", "put", TOPICS["nav"].key(P, "auv2"))

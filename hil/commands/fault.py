@@ -97,4 +97,10 @@ def run(args: argparse.Namespace) -> int:
         return 0 if replies else 1
     text, code = render(op, replies)
     print(text)
+    if not replies and security is not None and args.identity != "harness":
+        print(
+            f"hil fault: a secure run answers control/* only to the harness identity, not "
+            f"{args.identity!r} (docs/security.md)",
+            file=sys.stderr,
+        )
     return code

@@ -55,9 +55,22 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="auv1", help="vehicle id of acl.json (default auv1)")
 
 
+def _write_policies(keys_dir: Path, prefix: str, vehicle: str) -> None:
+    """acl.json (for HIL_KEYS / --keys sessions) and zenohd.json5 (the same policy for a
+    zenohd router that mounts the folder at /keys, as compose.yaml does)."""
+    from hil.keys import KeysError
+    from hil.secure import policy_for, router_config, write_policy
+
+    acl = policy_for(keys_dir, prefix, vehicle)
+    write_policy(keys_dir / "acl.json", acl)
+    write_policy(keys_dir / "zenohd.json5", router_config(acl))
+    if not (keys_dir / "harness.pem").is_file():
+        raise KeysError(f"{keys_dir / 'harness.pem'} is missing: the router's identity")
+
+
 def run(args: argparse.Namespace) -> int:
     from hil.keys import KeysError, add_key, init_keys
-    from hil.secure import policy_for, write_policy
+    from hil.secure import policy_for
 
     op = args.keys_op
     if op is None:
@@ -69,12 +82,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         if op == "init":
             names = init_keys(args.dir, args.name, args.host, args.days, args.force)
-            write_policy(args.dir / "acl.json", policy_for(args.dir, args.prefix, args.vehicle))
+            _write_policies(args.dir, args.prefix, args.vehicle)
             print(f"hil keys: CA and {len(names)} identities in {args.dir}: {', '.join(names)}")
-            print(f"  access-control policy in {args.dir / 'acl.json'}; keep ca.key private")
+            print(
+                f"  access-control policy in {args.dir / 'acl.json'} (and zenohd.json5 for a "
+                "router of its own, compose.yaml); keep ca.key private"
+            )
         elif op == "add":
             files = add_key(args.keys, args.name, args.host, args.days)
-            write_policy(args.keys / "acl.json", policy_for(args.keys, args.prefix, args.vehicle))
+            _write_policies(args.keys, args.prefix, args.vehicle)
             print(f"hil keys: enrolled {args.name}: {files.cert}, {files.key}")
             print(f"  give the device {args.keys / 'ca.pem'}, {files.cert.name}, {files.key.name}")
         else:
