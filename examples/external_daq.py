@@ -338,6 +338,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rate", type=float, default=20.0, help="FAULT: buffers per second")
     p.add_argument("--bad-shape", action="store_true", help="FAULT: 4 x 400 buffers")
     p.add_argument("--skip-seq", type=int, default=0, help="FAULT: lose one buffer after every N")
+    p.add_argument(
+        "--keys",
+        metavar="DIR",
+        help="a secure run (docs/security.md): mutual TLS with DIR/ca.pem and the device's "
+        "DIR/NAME.pem + DIR/NAME.key; endpoints must be tls/",
+    )
+    p.add_argument("--name", default="acquisition", help="with --keys: the certificate to use")
     args = p.parse_args(argv)
     if not args.connect and not args.listen:
         args.connect = ["tcp/127.0.0.1:7447"]
@@ -353,6 +360,18 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")  # only the endpoints given
     conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    if args.keys:
+        # Mutual TLS: the run's CA, and this device's own certificate for both directions.
+        tls = {
+            "root_ca_certificate": os.path.join(args.keys, "ca.pem"),
+            "listen_certificate": os.path.join(args.keys, f"{args.name}.pem"),
+            "listen_private_key": os.path.join(args.keys, f"{args.name}.key"),
+            "connect_certificate": os.path.join(args.keys, f"{args.name}.pem"),
+            "connect_private_key": os.path.join(args.keys, f"{args.name}.key"),
+            "enable_mtls": True,
+        }
+        for key, value in tls.items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
     try:
         session = zenoh.open(conf)

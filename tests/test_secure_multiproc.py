@@ -32,7 +32,7 @@ from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import TOPICS, ClockTick, Done, ShipTelemetry, ThrustCommand, done_key
 from shared.security import SecurityConfig
-from tests.bringup_util import stop
+from tests.bringup_util import REPO, device, start_hil, stop, wait_run_json
 from tests.conftest import scenario
 
 pytestmark = pytest.mark.multiproc
@@ -344,3 +344,59 @@ def test_zenohd_config_from_hil_keys_makes_a_secure_router(tmp_path: Path) -> No
     finally:
         for s in reversed(sessions):
             s.close()
+
+
+def test_an_enrolled_device_joins_a_secure_run_only_as_itself(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """examples/external_daq.py as the acquisition device of a secure run (an enrolled key
+    folder): with no key it cannot connect; with the monitor's certificate it cannot announce
+    itself as acquisition (the run gives up); with its own it closes the loop."""
+    keys = tmp_path / "keys"
+    init_keys(keys)
+    out = tmp_path / "impostor"
+    log = tmp_path / "impostor.log"
+    launcher = start_hil(
+        "run", "nominal", "--external", "acquisition", "--keys", str(keys), "--wait", "8",
+        "--duration", "5", "--out", str(out), log=log,
+    )  # fmt: skip
+    try:
+        locator = wait_run_json(out, launcher)
+        assert locator.startswith("tls/127.0.0.1:")
+        nokey = subprocess.run(
+            [sys.executable, str(REPO / "examples" / "external_daq.py"), "--connect", locator,
+             "--duration", "1"],
+            capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+        assert nokey.returncode == 1 and "cannot connect" in nokey.stderr, nokey.stderr
+        with device(
+            "--connect", locator, "--geometry", "truth", "--keys", str(keys), "--name",
+            "monitor", log=tmp_path / "impostor-device.log",
+        ):  # fmt: skip
+            assert launcher.wait(timeout=120) == 1
+    finally:
+        stop(launcher)
+    assert "nothing announced itself" in log.read_text(), log.read_text()
+
+    out = tmp_path / "run"
+    log = tmp_path / "run.log"
+    launcher = start_hil(
+        "run", "nominal", "--external", "acquisition", "--keys", str(keys), "--duration", "12",
+        "--out", str(out), log=log,
+    )  # fmt: skip
+    try:
+        locator = wait_run_json(out, launcher)
+        with device(
+            "--connect", locator, "--geometry", "truth", "--keys", str(keys), "--name",
+            "acquisition", log=tmp_path / "device.log",
+        ):  # fmt: skip
+            assert launcher.wait(timeout=120) == 0, log.read_text()
+    finally:
+        stop(launcher)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["secure"] is True
+    acq = next(s for s in metrics["services"] if s["name"] == "acquisition")
+    assert acq["external"] is True and acq["published"] > 100
+    loc = next(s for s in metrics["services"] if s["name"] == "localizer")
+    assert loc["received"] > 100 and loc["rejected"] == 0
+    assert metrics["t_a_s"] is not None, metrics
