@@ -144,8 +144,11 @@ def clock_master_role() -> Role:
 
 
 def tool_role(name: str) -> Role:
-    """A read-only tool: every topic, liveliness and status; it puts nothing."""
-    return Role(name=name, subscribe=("**",), query=("status/*",), watch=("alive/*",))
+    """A read-only tool: every topic, liveliness and status, and the router's admin-space
+    summary (the recorder's round trip, hil/record.py); it puts nothing."""
+    return Role(
+        name=name, subscribe=("**",), query=("status/*", "@/*/router"), watch=("alive/*",)
+    )
 
 
 def device_role(name: str) -> Role:
@@ -367,3 +370,20 @@ def beyond_loopback(endpoints: Iterable[str]) -> list[str]:
 def as_tls(endpoint: str) -> str:
     """``tcp/HOST:PORT`` as ``tls/HOST:PORT`` (other protocols unchanged)."""
     return "tls/" + endpoint[4:] if endpoint.startswith("tcp/") else endpoint
+
+
+def policy_table(roles: Iterable[Role]) -> str:
+    """A Markdown table of what each identity may put and subscribe to (docs/security.md keeps
+    the table of the current services, checked by a test)."""
+
+    def cell(keys: Sequence[str]) -> str:
+        return ", ".join(f"`{k}`" for k in keys) or "nothing"
+
+    lines = [
+        "| identity | may put | may subscribe to | answers / token |",
+        "|---|---|---|---|",
+    ]
+    for r in roles:
+        answers = cell(tuple(dict.fromkeys((*r.answer, *r.token))))
+        lines.append(f"| `{r.name}` | {cell(r.put)} | {cell(r.subscribe)} | {answers} |")
+    return "\n".join(lines)

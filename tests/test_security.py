@@ -283,3 +283,15 @@ def test_hil_keys_init_add_policy(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert main(["keys", "policy", "--vehicle", "auv2"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert allowed(printed, "plant", "put", TOPICS["nav"].key(P, "auv2"))
+
+
+def test_docs_security_table_is_the_generated_policy() -> None:
+    from shared.security import policy_table
+
+    text = (Path(__file__).parents[1] / "docs" / "security.md").read_text(encoding="utf-8")
+    begin, end = "<!-- policy-table:begin -->\n", "<!-- policy-table:end -->"
+    table = text[text.index(begin) + len(begin) : text.index(end)].strip()
+    assert table == policy_table(run_roles(service_specs())), (
+        "docs/security.md is out of date: regenerate the table between the policy-table "
+        "markers with shared.security.policy_table"
+    )
