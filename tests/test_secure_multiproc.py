@@ -400,3 +400,26 @@ def test_an_enrolled_device_joins_a_secure_run_only_as_itself(
     loc = next(s for s in metrics["services"] if s["name"] == "localizer")
     assert loc["received"] > 100 and loc["rejected"] == 0
     assert metrics["t_a_s"] is not None, metrics
+
+
+def test_hil_run_secure_record_joins_with_the_record_identity(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """`hil run --secure --record`: the recorder takes its certificate from run.json and holds
+    every message the run's publishers put (the recorder is a read-only tool identity)."""
+    from hil.record import read_mcap
+    from hil.run import execute
+
+    out, mcap = tmp_path / "run", tmp_path / "run.mcap"
+    doc = execute(scenario("nominal", duration_s=3.0), out, progress=False, record=mcap,
+                  secure=True)  # fmt: skip
+    assert doc["secure"] is True
+    info = json.loads((out / "run.json").read_text())
+    assert info["secure"] is True and info["locator"].startswith("tls/")
+    assert Path(info["keys"], "record.pem").is_file() and Path(info["acl"]).is_file()
+    rec = read_mcap(mcap)
+    services = {s["name"]: s for s in doc["services"]}
+    for topic in ("thrust", "fix", "buffer"):  # each its publisher's only output
+        t = TOPICS[topic]
+        n = services[t.publisher]["published"]
+        assert len(rec.by_suffix(t.suffix)) == n > 0, topic
