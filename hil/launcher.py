@@ -374,7 +374,7 @@ class Launcher:
                 if ext_missing:
                     parts.append(
                         f"external {', '.join(ext_missing)} (no liveliness token on {keys}; "
-                        f"connect it to {self.locator})"
+                        f"connect it to {self.locator}{self._join_hint()})"
                     )
                 if own_missing:
                     parts.append(", ".join(own_missing) + " to start")
@@ -640,6 +640,11 @@ class Launcher:
             f"  restarted {name} at t = {t_s:.2f} s (tick {k}, pid {proc.pid}, up after "
             f"{time.monotonic() - t_spawn:.1f} s wall{waited})"
         )
+
+    def _join_hint(self) -> str:
+        if self.secure is None:
+            return ""
+        return f" with its certificate from {self.secure.keys_dir}, docs/security.md"
 
     def _secure_info(self) -> dict[str, Any]:
         """What run.json says about --secure: the tools join with a certificate from ``keys``

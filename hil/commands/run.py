@@ -111,6 +111,15 @@ def run(args: argparse.Namespace) -> int:
     if args.keys is not None and not secure:
         print("hil run: --keys needs --secure (turned off by --no-secure)", file=sys.stderr)
         return 2
+    hosts = {e: e.split("/", 1)[-1].rsplit(":", 1)[0] for e in args.listen}
+    wildcard = [e for e, h in hosts.items() if h in ("0.0.0.0", "[::]")]
+    if secure and args.keys is None and wildcard:
+        print(
+            f"hil run: warning: {', '.join(wildcard)} with an ephemeral key set: a device "
+            "checks that the router's certificate names the address it dials; listen on that "
+            "address, or make the keys with `hil keys init DIR --host ADDRESS` and use --keys",
+            file=sys.stderr,
+        )
     try:
         doc = execute(
             sc,
