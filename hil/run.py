@@ -163,20 +163,27 @@ def execute(
     wait_s: float | None = None,
     record: Path | None = None,
     listen: tuple[str, ...] = (),
+    secure: bool = False,
+    keys: Path | None = None,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
-    with ``record``, every message of the run to that MCAP file (hil/record.py)."""
+    with ``record``, every message of the run to that MCAP file (hil/record.py); ``secure``:
+    mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
+    (docs/security.md)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
+    if secure:
+        opts = replace(opts, secure=True, keys_dir=keys)
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     with recording_run(record, opts, meta) as rec_opts:
         rec = run_scenario(sc, rec_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
+    doc["secure"] = secure  # mutual TLS and access control (docs/security.md)
     dump_json(out_dir / "metrics.json", doc)
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(
