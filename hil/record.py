@@ -17,6 +17,13 @@ as it crossed the network, with
 
 Payloads that are not valid messages (injected faults, a device in bring-up) are recorded too,
 on their key's channel, with ``publish_time`` 0 when their header cannot be read.
+
+Beside these raw channels the recorder writes the **decoded view** of the run
+(:mod:`hil.foxglove_view`: poses, scene, transforms, fixes, thrust, link, acoustic buffers,
+events), channels whose names start with ``/``, schema encoding ``protobuf`` (Foxglove schemas)
+or ``jsonschema``, message encoding ``protobuf`` or ``json``, ``log_time`` = the recording's
+start (wall clock, Unix ns, metadata record ``view``) + the message's simulated ``t_s``, so
+Foxglove plays them at simulated speed. :func:`read_mcap` reads only the raw channels.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from hil.foxglove_view import ViewBuilder, ViewMessage
 from hil.launcher import RunOptions
 from shared.bus import BusConfig, zenoh_config
 from shared.protocol import (
@@ -48,9 +56,13 @@ from shared.protocol import (
     MESSAGE_TYPES,
     TOPICS,
     TOPICS_BY_ID,
+    BeaconParams,
+    ClockTick,
+    DataChunk,
     DecodeError,
     Done,
     Message,
+    alive_key,
     decode,
 )
 from shared.protocol_doc import message_table
@@ -129,6 +141,7 @@ class McapLog:
         self._writer.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._view_channels: dict[str, int] = {}
         self.counts: Counter[str] = Counter()
         self.closed = False
 
@@ -176,6 +189,27 @@ class McapLog:
         )
         self.counts[key] += 1
 
+    def write_view(self, items: Iterable[ViewMessage], epoch_ns: int) -> None:
+        """Append decoded view messages (log time ``epoch_ns`` + their simulated time)."""
+        for vm in items:
+            ch = vm.channel
+            cid = self._view_channels.get(ch.topic)
+            if cid is None:
+                sid = self._schemas.get(ch.schema_name)
+                if sid is None:
+                    sid = self._schemas[ch.schema_name] = self._writer.register_schema(
+                        name=ch.schema_name, encoding=ch.schema_encoding, data=ch.schema_data
+                    )
+                cid = self._view_channels[ch.topic] = self._writer.register_channel(
+                    topic=ch.topic,
+                    message_encoding=ch.message_encoding,
+                    schema_id=sid,
+                    metadata={"view": "decoded"},
+                )
+            t_ns = epoch_ns + max(round(vm.t_s * 1e9), 0)
+            self._writer.add_message(channel_id=cid, log_time=t_ns, data=vm.data, publish_time=t_ns)
+            self.counts[ch.topic] += 1
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
@@ -200,6 +234,9 @@ class Recorder:
         Extra entries of the ``run`` metadata record (e.g. ``scenario`` as JSON).
     key_expr : str, optional
         What to record instead of ``prefix/vehicle/**``.
+    view : ViewBuilder or None, optional
+        Converter of the decoded channels (default: one with the paper's geometry);
+        ``False`` records the raw channels only.
     """
 
     def __init__(
@@ -210,6 +247,7 @@ class Recorder:
         vehicle: str = "auv1",
         metadata: dict[str, str] | None = None,
         key_expr: str | None = None,
+        view: ViewBuilder | bool | None = None,
     ) -> None:
         self.path = Path(path)
         self.connect = tuple(connect)
@@ -230,6 +268,13 @@ class Recorder:
         self._dones: dict[str, Done] = {}
         self._key_counts: Counter[str] = Counter()
         self.error: BaseException | None = None
+        self.view: ViewBuilder | None = (
+            None if view is False else view if isinstance(view, ViewBuilder) else ViewBuilder()
+        )
+        self.view_s = 0.0  # CPU time spent converting and writing the decoded channels
+        self._epoch_ns = time.time_ns()
+        self._alive_sub: Any = None
+        self.closing = False  # set once the run is being stopped: services leaving is expected
 
     @property
     def received(self) -> int:
@@ -241,6 +286,9 @@ class Recorder:
         self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in stop()
         self._log = McapLog(self._stream)
         self._log.metadata("run", self.meta)
+        self._epoch_ns = time.time_ns()
+        if self.view is not None:
+            self._log.metadata("view", {"epoch_ns": str(self._epoch_ns), "time": "epoch_ns + t_s"})
         # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
         cfg = BusConfig(prefix=self.prefix, vehicle=self.vehicle, mode="peer", connect=self.connect)
         self._session = zenoh.open(zenoh_config(cfg))
@@ -256,6 +304,16 @@ class Recorder:
             put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
         self._sub = self._session.declare_subscriber(self.key_expr, on_sample)
+        if self.view is not None:
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                up = sample.kind == zenoh.SampleKind.PUT
+                put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
+
+            self._alive_sub = self._session.liveliness().declare_subscriber(
+                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
+            )
         self._barrier()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -276,7 +334,16 @@ class Recorder:
                 return
             key, payload, t_ns = item
             try:
+                if key in (_ALIVE, _GONE):
+                    if self.view is not None:
+                        events = self.view.on_service(payload.decode(), key == _ALIVE, self.closing)
+                        log.write_view(events, self._epoch_ns)
+                    continue
                 log.write(key, payload, t_ns)
+                if self.view is not None:
+                    t0 = time.thread_time()
+                    log.write_view(view_of(self.view, key, payload), self._epoch_ns)
+                    self.view_s += time.thread_time() - t0
             except Exception as exc:  # keep the run going; stop() reports it
                 self.error = exc
                 return
@@ -320,6 +387,9 @@ class Recorder:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
+            self._alive_sub = None
         if self._thread is not None:
             self._q.put(None)
             self._thread.join(timeout=30.0)
@@ -333,6 +403,24 @@ class Recorder:
             self._session.close()
             self._session = None
         return self._received
+
+
+_ALIVE = "\x00alive"
+_GONE = "\x00gone"
+_NOT_VIEWED = (Done, ClockTick, BeaconParams, DataChunk)
+
+
+def view_of(view: ViewBuilder, key: str, payload: bytes) -> list[ViewMessage]:
+    """The decoded view messages of one raw payload received on ``key`` (see hil.foxglove_view)."""
+    _p, _v, suffix = split_key(key)
+    cls = message_class_for(suffix)
+    if cls is None or cls in _NOT_VIEWED:
+        return []
+    try:
+        msg = decode(payload, cls)
+    except DecodeError as exc:
+        return view.on_undecodable(key, str(exc), header_time_s(payload))
+    return view.on_message(msg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,6 +467,8 @@ def read_mcap(path: Path) -> Recording:
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != ENCODING:
+                continue  # a decoded view channel (hil.foxglove_view), not a wire message
             _p, _v, suffix = split_key(channel.topic)
             msgs.append(
                 Recorded(
@@ -543,7 +633,10 @@ def load_json_meta(rec: Recording, name: str) -> Any:
 
 @contextlib.contextmanager
 def recording_run(
-    path: Path | None, opts: RunOptions, metadata: dict[str, str] | None = None
+    path: Path | None,
+    opts: RunOptions,
+    metadata: dict[str, str] | None = None,
+    view: ViewBuilder | None = None,
 ) -> Iterator[RunOptions]:
     """``opts`` extended to record the run to ``path`` (unchanged when ``path`` is None).
 
@@ -558,7 +651,7 @@ def recording_run(
     meta = dict(metadata or {})
 
     def on_ready(locator: str) -> None:
-        rec = Recorder(path, (locator,), opts.prefix, opts.vehicle, metadata=meta)
+        rec = Recorder(path, (locator,), opts.prefix, opts.vehicle, metadata=meta, view=view)
         rec.start()
         holder.append(rec)
         if opts.on_ready is not None:
@@ -569,6 +662,7 @@ def recording_run(
             opts.before_stop()
         for rec in holder:
             rec.settle(3.0)
+            rec.closing = True
 
     try:
         yield dataclasses.replace(opts, on_ready=on_ready, before_stop=before_stop)

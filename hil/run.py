@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
+from hil.foxglove_view import ViewBuilder, geometry_from_scenario, planned_events
 from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
@@ -172,7 +173,8 @@ def execute(
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
-    with recording_run(record, opts, meta) as rec_opts:
+    view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    with recording_run(record, opts, meta, view=view) as rec_opts:
         rec = run_scenario(sc, rec_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros

@@ -49,8 +49,10 @@ def test_record_run_then_replay_acquisition_is_exact(tmp_path: Path, no_orphans:
         chans = {c.topic: c for c in summary.channels.values()}
         for key in ("acq/buffer", "loc/fix", "ctrl/thrust", "clock/tick", "clock/done/plant"):
             assert f"hil/auv1/{key}" in chans
-        assert all(c.message_encoding == ENCODING for c in chans.values())
-        assert {s.encoding for s in summary.schemas.values()} == {ENCODING}
+        raw = {t: c for t, c in chans.items() if not t.startswith("/")}  # not the decoded view
+        assert all(c.message_encoding == ENCODING for c in raw.values())
+        raw_schemas = {c.schema_id for c in raw.values()}
+        assert {summary.schemas[i].encoding for i in raw_schemas} == {ENCODING}
         names = {s.name for s in summary.schemas.values()}
         assert {"hil.AcqBuffer", "hil.Fix", "hil.Done", "hil.ClockTick"} <= names
         times: list[tuple[int, float]] = [
