@@ -13,6 +13,7 @@ from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario
+from hil.view import viewing_run
 from shared.config import to_mapping
 from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.names import SERVICES
@@ -164,9 +165,12 @@ def execute(
     wait_s: float | None = None,
     record: Path | None = None,
     listen: tuple[str, ...] = (),
+    view_port: int | None = None,
+    view_host: str = "127.0.0.1",
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
-    with ``record``, every message of the run to that MCAP file (hil/record.py)."""
+    with ``record``, every message of the run to that MCAP file (hil/record.py); with
+    ``view_port``, the run live over the Foxglove WebSocket protocol (hil/view.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
@@ -174,8 +178,12 @@ def execute(
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
-    with recording_run(record, opts, meta, view=view) as rec_opts:
-        rec = run_scenario(sc, rec_opts)
+    live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    with (
+        recording_run(record, opts, meta, view=view) as rec_opts,
+        viewing_run(view_port, rec_opts, live, view_host) as run_opts,
+    ):
+        rec = run_scenario(sc, run_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external

@@ -45,6 +45,21 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="where the run's router listens (default tcp/127.0.0.1:<free port>), e.g. "
         "tcp/<this host's lab address>:7447 for devices on a lab network",
     )
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=8765,
+        metavar="PORT",
+        help="serve the run live to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; "
+        "0: a free port, written to OUT/view.json); see docs/viewing.md",
+    )
+    p.add_argument(
+        "--view-host",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="where --view listens (default 127.0.0.1: this machine only)",
+    )
     p.set_defaults(func=run)
 
 
@@ -81,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
             wait_s=args.wait,
             record=args.record,
             listen=tuple(args.listen),
+            view_port=args.view,
+            view_host=args.view_host,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
