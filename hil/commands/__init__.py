@@ -18,5 +18,9 @@ COMMANDS: dict[str, str] = {
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
     "bench": "measure speed and latency of the distributed emulation on this machine",
+    "scenarios": "list the built-in scenarios with their descriptions",
+    "view": "serve a running emulation live to Foxglove (WebSocket)",
+    "echo": "print the decoded messages of one key, live or from a recording",
+    "pub": "publish hand-made messages of one topic into a run (bench tests of a device)",
 }
 """Verb -> one-line help, in the order ``hil --help`` lists them."""

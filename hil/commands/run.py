@@ -19,7 +19,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "and write metrics.json, series.csv, figure.png and the logs to --out."
         ),
     )
-    p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
+    p.add_argument(
+        "scenario",
+        help="a YAML file, or a built-in name such as nominal (`hil scenarios` lists them all)",
+    )
     p.add_argument("--controller", choices=["pd", "mpc"], help="control law (default: scenario's)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: lockstep)")
     p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
