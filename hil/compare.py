@@ -38,6 +38,7 @@ from hil.results import (
     LAW_LABELS,
     Series,
     mark_disturbance,
+    mark_faults,
     panel_bitrate,
     panel_link_length,
     panel_pointing,
@@ -196,6 +197,20 @@ def _doc_rows(docs: dict[str, dict[str, Any]]) -> list[tuple[str, dict[str, str]
     ]
 
 
+PAPER_DURATION_S = 100.0
+"""Length of the paper's runs (Figs 11-16, Table IV)."""
+
+
+def duration_note(sc: Scenario) -> str | None:
+    """A warning when the run's duration is not the paper's (its rows are for 100 s runs)."""
+    if abs(sc.duration_s - PAPER_DURATION_S) < 1e-9:
+        return None
+    return (
+        f"note: {sc.duration_s:g} s simulated, the paper's rows are for {PAPER_DURATION_S:g} s "
+        "runs: RMSE, time in cone and bits delivered are not comparable one to one"
+    )
+
+
 def table_iv_markdown(sc: Scenario, docs: dict[str, dict[str, Any]]) -> str:
     """Table IV in the paper's shape: per law, our row and the paper's row."""
     case = paper_case(sc)
@@ -243,6 +258,7 @@ def compare_markdown(
         f"run {stamp}, commit {_commit()}",
         f"- each run's own folder: `{out_dir / 'pd'}`, `{out_dir / 'mpc'}`",
         f"- paper's rows: Table IV, {case} case; the paper reports RMSE and t_a only (–)",
+        *([f"- **{duration_note(sc)}**"] if duration_note(sc) else []),
         f"- RMSE window: {window} (the scenario's `metrics`), per sample, ship minus AUV, "
         "yaw wrapped; t_a first entry into the cone, t_b entry for good, restore Δt from "
         "leaving after the impulse to re-entering for good (0 = never left)",
@@ -277,6 +293,9 @@ def summary_text(sc: Scenario, docs: dict[str, dict[str, Any]]) -> str:
         lines.append(f"  {head:<{label_w}}  {cells}")
     fails = docs["mpc"].get("mpc_failures", 0)
     lines.append(f"  {'MPC failures':<{label_w}}  {'':>11}{'':>11}{fails:>11}")
+    note = duration_note(sc)
+    if note:
+        lines.append(f"  {note}")
     return "\n".join(lines)
 
 
@@ -311,6 +330,7 @@ def plot_compare(out_dir: Path, runs: dict[str, Series], sc: Scenario) -> list[P
     )
     for a, (ylabel, ship_key, auv_key) in zip(axes, heads, strict=True):
         mark_disturbance(a, sc)
+        mark_faults(a, sc, runs)
         ship = first[ship_key]
         if ship_key == "ship_heading_rad":
             ship = np.unwrap(ship)

@@ -16,7 +16,7 @@ from hil import metrics
 from hil.scenario import Scenario
 from services.modem.core import solve_cone
 from shared.geometry import wrap_angle
-from shared.protocol import AuvState, Fix, LinkStatus, ShipState, ThrustCommand
+from shared.protocol import AuvState, ControlMode, Fix, LinkStatus, ShipState, ThrustCommand
 
 Arr = npt.NDArray[np.float64]
 
@@ -221,6 +221,75 @@ def mark_disturbance(a: Any, sc: Scenario) -> None:
         a.axvspan(imp.t_s, imp.t_s + imp.duration_s, color="0.85", lw=0)
 
 
+def fault_marks(
+    sc: Scenario, runs: dict[str, Series], events: Sequence[dict[str, Any]] = ()
+) -> dict[str, list[tuple[float, float]]]:
+    """What :func:`mark_faults` draws, as time windows per kind (pure; for tests and plots).
+
+    ``blackout``: the scenario's blackout windows (any topic); ``kill`` and ``restart``:
+    the launcher's service events (instants, t0 == t1; planned kills when no events are
+    given); ``watchdog``: the spans in which a run's controller was in SAFE mode.
+    """
+    out: dict[str, list[tuple[float, float]]] = {
+        "blackout": [],
+        "kill": [],
+        "restart": [],
+        "watchdog": [],
+    }
+    for imps in sc.faults.rules_by_topic().values():
+        for imp in imps:
+            out["blackout"] += [(float(t0), float(t1)) for t0, t1 in imp.blackouts]
+    if events:
+        for ev in events:
+            t = float(ev.get("t_s", 0.0))
+            kind = "restart" if ev.get("event") == "restarted" else "kill"
+            out[kind].append((t, t))
+    else:
+        for sf in sc.faults.services.values():
+            out["kill"] += [(float(t), float(t)) for t in sf.kill_at_s]
+    for s in runs.values():
+        out["watchdog"] += _spans(s.t, s["mode"] == float(ControlMode.SAFE))
+    return out
+
+
+def _spans(t: Arr, on: npt.NDArray[np.bool_]) -> list[tuple[float, float]]:
+    """``[t0, t1]`` of each run of True in ``on`` (``t`` increasing, same length)."""
+    if not len(t):
+        return []
+    edges = np.diff(np.concatenate(([0], on.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [(float(t[i]), float(t[j])) for i, j in zip(starts, ends, strict=True)]
+
+
+_FAULT_STYLE = {
+    "blackout": {"color": "tab:purple", "alpha": 0.15},
+    "watchdog": {"color": "tab:orange", "alpha": 0.25},
+    "kill": {"color": "tab:red", "ls": "--", "lw": 1.0},
+    "restart": {"color": "tab:green", "ls": "--", "lw": 1.0},
+}
+_FAULT_LABEL = {
+    "blackout": "blackout",
+    "watchdog": "watchdog (SAFE)",
+    "kill": "service killed",
+    "restart": "service restarted",
+}
+
+
+def mark_faults(
+    a: Any, sc: Scenario, runs: dict[str, Series], events: Sequence[dict[str, Any]] = ()
+) -> None:
+    """Mark blackouts, kills, restarts and watchdog trips on a time axis (one legend entry
+    per kind)."""
+    for kind, spans in fault_marks(sc, runs, events).items():
+        style = _FAULT_STYLE[kind]
+        for i, (t0, t1) in enumerate(spans):
+            label = _FAULT_LABEL[kind] if i == 0 else None
+            if kind in ("kill", "restart"):
+                a.axvline(t0, label=label, **style)
+            else:
+                a.axvspan(t0, max(t1, t0 + sc.dt_s), lw=0, label=label, **style)
+
+
 def panel_xy(a: Any, runs: dict[str, Series]) -> None:
     """x-y trajectories of the ship and of each run's AUV (Figs 11b, 14b)."""
     first = next(iter(runs.values()))
@@ -236,10 +305,13 @@ def panel_xy(a: Any, runs: dict[str, Series]) -> None:
     a.legend(loc="best", fontsize=8)
 
 
-def panel_link_length(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+def panel_link_length(
+    a: Any, runs: dict[str, Series], sc: Scenario, events: Sequence[dict[str, Any]] = ()
+) -> None:
     """Link length d against the cone's slant height d_C and the depth (Figs 12a, 15a)."""
     cone = solve_cone(sc.modem.optical)
     mark_disturbance(a, sc)
+    mark_faults(a, sc, runs, events)
     for name, s in runs.items():
         a.plot(s.t, s["d_m"], color=LAW_COLORS.get(name), label=_label(name))
     a.axhline(cone.d_c_m, color="k", ls=":", label=f"d_C = {cone.d_c_m:.3f} m")
@@ -250,9 +322,12 @@ def panel_link_length(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
     a.legend(loc="best", fontsize=8)
 
 
-def panel_bitrate(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+def panel_bitrate(
+    a: Any, runs: dict[str, Series], sc: Scenario, events: Sequence[dict[str, Any]] = ()
+) -> None:
     """log10 of the bit rate with the target line (Figs 12b, 15b); 0 bit/s is not drawn."""
     mark_disturbance(a, sc)
+    mark_faults(a, sc, runs, events)
     for name, s in runs.items():
         b = np.where(s["bitrate_bps"] > 0, s["bitrate_bps"], np.nan)
         a.plot(s.t, np.log10(b), color=LAW_COLORS.get(name), label=_label(name))
@@ -264,9 +339,12 @@ def panel_bitrate(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
     a.legend(loc="best", fontsize=8)
 
 
-def panel_pointing(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
+def panel_pointing(
+    a: Any, runs: dict[str, Series], sc: Scenario, events: Sequence[dict[str, Any]] = ()
+) -> None:
     """Receiver pointing error psi against the field of view Psi_C (Figs 13, 16)."""
     mark_disturbance(a, sc)
+    mark_faults(a, sc, runs, events)
     for name, s in runs.items():
         a.plot(s.t, np.degrees(s["psi_rad"]), color=LAW_COLORS.get(name), label=_label(name))
     psi_c = sc.modem.optical.psi_c_deg
@@ -277,11 +355,19 @@ def panel_pointing(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
     a.legend(loc="best", fontsize=8)
 
 
-def plot_runs(path: Path, runs: dict[str, Series], sc: Scenario, title: str = "") -> None:
+def plot_runs(
+    path: Path,
+    runs: dict[str, Series],
+    sc: Scenario,
+    title: str = "",
+    events: Sequence[dict[str, Any]] = (),
+) -> None:
     """Figure in the shape of the paper's Figs 11-13 (one colour per run in ``runs``).
 
     Panels: x-y trajectories of the ship and the AUV(s); link length d with the cone's slant
     height d_C; log10 of the bit rate with the 10 Mbps line; pointing error psi with Psi_C.
+    Every time axis marks the faults (:func:`mark_faults`; ``events``: the launcher's
+    service events of a single run).
     """
     import matplotlib
 
@@ -291,11 +377,11 @@ def plot_runs(path: Path, runs: dict[str, Series], sc: Scenario, title: str = ""
     fig, ax = plt.subplots(2, 2, figsize=(11, 8.5))
     panel_xy(ax[0, 0], runs)
     ax[0, 0].set_title("trajectories (x-y)")
-    panel_link_length(ax[0, 1], runs, sc)
+    panel_link_length(ax[0, 1], runs, sc, events)
     ax[0, 1].set_title("link length")
-    panel_bitrate(ax[1, 0], runs, sc)
+    panel_bitrate(ax[1, 0], runs, sc, events)
     ax[1, 0].set_title("bit rate")
-    panel_pointing(ax[1, 1], runs, sc)
+    panel_pointing(ax[1, 1], runs, sc, events)
     ax[1, 1].set_title("receiver pointing error")
     if title:
         fig.suptitle(title)

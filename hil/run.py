@@ -140,6 +140,11 @@ def summary_table(doc: dict[str, Any]) -> str:
         ("mean bit rate", fmt(doc["mean_bitrate_bps"] / 1e6, " Mbit/s")),
         ("localisation RMSE", fmt(doc["loc_rmse_m"], " m")),
         (
+            "restarts / watchdog trips",
+            f"{fmt(doc.get('restarts'))} / {fmt(doc.get('watchdog_trips'))}",
+        ),
+        ("link outage after t_a", fmt(doc.get("link_outage_s"), " s")),
+        (
             "simulated / wall",
             f"{doc['sim_s']:g} s / {doc['wall_s']:.2f} s "
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
@@ -194,6 +199,7 @@ def execute(
         {sc.controller.law: series},
         sc,
         title=f"{sc.name}: {sc.controller.law}, {sc.clock}, seed {sc.seed}",
+        events=rec.service_events,
     )
     return doc
 

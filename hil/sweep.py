@@ -390,7 +390,8 @@ def write_tables(
 def plot_sweep(
     path: Path, rows: Sequence[dict[str, Any]], keys: Sequence[str], metrics: Sequence[str]
 ) -> None:
-    """The metrics against the first key: mean per controller, min-max spread over seeds."""
+    """The metrics against the first key: mean per controller, min-max spread over seeds;
+    y axes include zero."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -421,6 +422,9 @@ def plot_sweep(
             ax.errorbar(
                 xs, mean, yerr=[lo, hi], marker="o", capsize=3, label=label, color=colors.get(law)
             )
+        # From zero: a flat result must look flat (autoscale zoomed 0.490-0.500 to full height).
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, 0.0), max(hi, 0.0))
         ax.set_xlabel(keys[0] if keys else "")
         ax.set_ylabel(LABELS.get(m, m))
         ax.set_title(LABELS.get(m, m))
