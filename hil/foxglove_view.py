@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 from foxglove.messages import (
     Color,
     CylinderPrimitive,
@@ -396,11 +397,27 @@ def _enum_name(enum_cls: Any, value: int) -> str:
         return f"UNKNOWN({value})"
 
 
-def _buffer_arrays(msg: AcqBuffer) -> np.ndarray:
-    x = np.asarray(msg.samples, dtype=np.float64)
+def _buffer_arrays(msg: AcqBuffer) -> npt.NDArray[np.float32]:
+    """The samples in physical units (sample / gain), float32, channel-major."""
+    x = np.asarray(msg.samples)
     if msg.sample_type == SampleType.INT16 or msg.gain != 1.0:
-        x = x / msg.gain
-    return x
+        return (x.astype(np.float64) / msg.gain).astype(np.float32)
+    return x.astype(np.float32, copy=False)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        out.append(low | 0x80 if n else low)
+        if not n:
+            return bytes(out)
+
+
+def _packed_floats(field_number: int, values: npt.NDArray[np.float32]) -> bytes:
+    """One packed ``repeated float`` field in protobuf wire format (tag, length, LE floats)."""
+    data = np.ascontiguousarray(values, dtype="<f4").tobytes()
+    return _varint(field_number << 3 | 2) + _varint(len(data)) + data
 
 
 _LEVELS = {
@@ -606,22 +623,22 @@ class ViewBuilder:
 
     def _buffer(self, msg: AcqBuffer) -> ViewMessage:
         x = _buffer_arrays(msg)
-        x = np.where(np.isfinite(x), x, 0.0).astype(np.float32)
-        h = [x[c] if c < x.shape[0] else () for c in range(4)]
+        if not np.isfinite(x).all():
+            x = np.where(np.isfinite(x), x, np.float32(0.0))
         rms = np.sqrt(np.mean(np.square(x, dtype=np.float64), axis=1)) if x.size else ()
-        pb = _AcousticBuffer(
+        head = _AcousticBuffer(
             t_s=float(msg.t_s),
             seq=int(msg.seq),
             t0_s=float(msg.t0_s),
             fs_hz=float(msg.fs_hz),
             clipped=bool(msg.clipped),
-            h1=h[0],
-            h2=h[1],
-            h3=h[2],
-            h4=h[3],
             rms=rms,
-        )
-        return ViewMessage(CH_BUFFER, float(msg.t_s), pb.SerializeToString())
+        ).SerializeToString()
+        # h1..h4 (fields 6-9) appended as packed floats: the same bytes protobuf would write,
+        # ~5 us instead of ~300 us through the message class (a message's fields may come in
+        # any order on the wire).
+        rows = b"".join(_packed_floats(6 + c, x[c]) for c in range(min(x.shape[0], 4)))
+        return ViewMessage(CH_BUFFER, float(msg.t_s), head + rows)
 
     # -- scene --------------------------------------------------------------------------------
     def _transforms(self, t_s: float) -> ViewMessage:

@@ -636,18 +636,20 @@ def recording_run(
     path: Path | None,
     opts: RunOptions,
     metadata: dict[str, str] | None = None,
-    view: ViewBuilder | None = None,
+    view: ViewBuilder | bool | None = None,
+    holder: list[Recorder] | None = None,
 ) -> Iterator[RunOptions]:
     """``opts`` extended to record the run to ``path`` (unchanged when ``path`` is None).
 
     The recorder joins once every service is alive (``on_ready``) and, before the launcher
     stops anything, waits until it holds every message the last dones account for
-    (``before_stop``); the file is finished on every exit path.
+    (``before_stop``); the file is finished on every exit path. ``view``: the converter of
+    the decoded channels (None: the paper's geometry; False: raw channels only).
     """
     if path is None:
         yield opts
         return
-    holder: list[Recorder] = []
+    holder = [] if holder is None else holder  # the caller may pass a list to look at them
     meta = dict(metadata or {})
 
     def on_ready(locator: str) -> None:

@@ -11,6 +11,7 @@ import json
 import math
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -248,3 +249,35 @@ def test_recording_has_decodable_view_channels(tmp_path: Path, no_orphans: None)
         ]
     assert times[-1] == pytest.approx(2.0)  # log time = epoch + simulated time
     assert json.loads(meta["run"]["scenario"])["duration_s"] == 2.0
+
+
+def _fields_of(ch: Any) -> set[str]:
+    if ch.schema_encoding == "jsonschema":
+        return set(json.loads(ch.schema_data)["properties"])
+    from google.protobuf import descriptor_pb2, descriptor_pool
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(ch.schema_data)
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return {f.name for f in pool.FindMessageTypeByName(ch.schema_name).fields}
+
+
+def test_layout_file_is_current_and_names_existing_fields() -> None:
+    from hil.foxglove_layout import app_layout, layout_json
+
+    path = Path(__file__).resolve().parent.parent / "docs" / "foxglove_layout.json"
+    assert path.read_text(encoding="utf-8") == layout_json(), (
+        "regenerate: python -m hil.foxglove_layout > docs/foxglove_layout.json"
+    )
+    by_topic = {c.topic: c for c in CHANNELS}
+    cfg = app_layout()["configById"]
+    paths = [p["value"] for c in cfg.values() for p in c.get("paths", [])]
+    paths += [c["path"] for c in cfg.values() if "path" in c]
+    assert len(paths) >= 10
+    for p in paths:
+        topic, field = p.split(".", 1)
+        assert field.removesuffix("[:]") in _fields_of(by_topic[topic]), p
+    topics = {t for c in cfg.values() for t in c.get("topics", {})}
+    topics |= {c[k] for c in cfg.values() for k in ("topicToRender", "topicPath") if k in c}
+    assert topics <= set(by_topic) and "/scene" in topics and "/events" in topics

@@ -21,19 +21,26 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "Join a running emulation (--run OUT or --connect LOCATOR) and write every "
             "message under PREFIX/VEHICLE/** to FILE.mcap: one channel per key, one schema "
             "per message type (encoding hil-binary-v1), publish_time = the message's "
-            "simulated time, log_time = wall time. Stops after --for seconds or at Ctrl-C."
+            "simulated time, log_time = wall time; plus the decoded channels Foxglove shows "
+            "(docs/viewing.md) unless --raw-only. Stops after --for seconds or at Ctrl-C."
         ),
     )
     p.add_argument("file", type=Path, help="the .mcap file to write")
     add_target_args(p)
     p.add_argument("--for", dest="for_s", type=float, metavar="S", help="seconds to record")
     p.add_argument("--keyexpr", help="what to record (default: PREFIX/VEHICLE/**)")
+    p.add_argument(
+        "--raw-only",
+        action="store_true",
+        help="only the raw wire channels, not the decoded Foxglove channels (docs/viewing.md)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from hil.join import JoinError, resolve_target
     from hil.record import Recorder
+    from hil.view import builder_for_run_dir
 
     try:
         target = resolve_target(args)
@@ -41,8 +48,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil record: {exc}", file=sys.stderr)
         return 2
     meta = {"clock": target.clock or "", "recorded_by": "hil record"}
+    view = False if args.raw_only else builder_for_run_dir(target.run_dir)
     rec = Recorder(
-        args.file, target.connect, target.prefix, target.vehicle, meta, key_expr=args.keyexpr
+        args.file,
+        target.connect,
+        target.prefix,
+        target.vehicle,
+        meta,
+        key_expr=args.keyexpr,
+        view=view,
     )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
