@@ -34,7 +34,7 @@ from hil.foxglove_view import (
     geometry_from_scenario,
     planned_events,
 )
-from hil.launcher import RunOptions
+from hil.launcher import RunError, RunOptions
 from hil.record import view_of
 from shared.bus import BusConfig, zenoh_config
 from shared.protocol import alive_key
@@ -206,7 +206,10 @@ def viewing_run(
         yield opts
         return
     live = LiveView(host, port, view, opts.prefix, opts.vehicle)
-    live.serve()
+    try:
+        live.serve()
+    except Exception as exc:  # the SDK raises its own error type when the port is taken
+        raise RunError(f"--view: cannot listen on {host}:{port}: {exc}") from None
     (opts.out_dir).mkdir(parents=True, exist_ok=True)
     (opts.out_dir / "view.json").write_text(
         json.dumps({"url": live.url, "host": host, "port": live.port}) + "\n", encoding="utf-8"
