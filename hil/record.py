@@ -48,7 +48,7 @@ from mcap.writer import Writer
 
 from hil.foxglove_view import ViewBuilder, ViewMessage
 from hil.launcher import RunOptions
-from shared.bus import BusConfig, zenoh_config
+from shared.bus import BusConfig, query_json, zenoh_config
 from shared.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -64,6 +64,7 @@ from shared.protocol import (
     Message,
     alive_key,
     decode,
+    status_key,
 )
 from shared.protocol_doc import message_table
 
@@ -315,6 +316,8 @@ class Recorder:
                 alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
             )
         self._barrier()
+        if self._wait_linked():
+            self._barrier()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -324,6 +327,22 @@ class Recorder:
         for zid in self._session.info.routers_zid():
             for _reply in self._session.get(f"@/{zid}/router", timeout=2.0):
                 pass
+
+    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
+        """Wait until this session has a direct link to every service that answers its status
+        query (peers publish to each other directly: until the link is up, a service may not
+        yet know of our subscription and its first messages would miss us). Returns whether
+        there were services to wait for."""
+        assert self._session is not None
+        info = self._session.info
+        key = status_key(self.prefix, self.vehicle, "*")
+        deadline = time.monotonic() + timeout_s
+        zids = {str(r["zid"]) for r in query_json(self._session, key, 1.0) if r.get("zid")}
+        while zids and time.monotonic() < deadline:
+            if zids <= {str(z) for z in info.peers_zid()}:
+                break
+            time.sleep(0.01)
+        return bool(zids)
 
     def _write_loop(self) -> None:
         assert self._log is not None

@@ -128,10 +128,14 @@ class Replayer:
     def _serve(self, run_dir: Path, timeout_s: float) -> None:
         path = run_dir / "run.json"
         deadline = time.monotonic() + timeout_s
-        while not path.exists():
+        info: dict[str, Any] | None = None
+        while info is None:  # the launcher may be writing it: read until it parses
             if self.stop.wait(0.02) or time.monotonic() > deadline:
                 return
-        info = json.loads(path.read_text(encoding="utf-8"))
+            try:
+                info = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                info = None
         prefix, vehicle = str(info["prefix"]), str(info["vehicle"])
         cfg = BusConfig(
             prefix=prefix, vehicle=vehicle, mode="client", connect=(str(info["locator"]),)
