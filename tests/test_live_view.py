@@ -1,13 +1,14 @@
-"""`hil run --view`: a Foxglove WebSocket client receives the server info, the advertised
-channels and decodable messages of every channel (the Foxglove WebSocket protocol, subprotocol
-``foxglove.sdk.v1``: JSON text frames ``serverInfo``/``advertise``, binary ``MessageData``
-frames ``0x01 | u32 subscription | u64 log time | payload``)."""
+"""`hil run --view` and `hil view`: a Foxglove WebSocket client receives the server info, the
+advertised channels and decodable messages of every channel (the Foxglove WebSocket protocol,
+subprotocol ``foxglove.sdk.v1``: JSON text frames ``serverInfo``/``advertise``, binary
+``MessageData`` frames ``0x01 | u32 subscription | u64 log time | payload``)."""
 
 from __future__ import annotations
 
 import asyncio
 import base64
 import json
+import re
 import struct
 import time
 from collections import Counter
@@ -18,13 +19,14 @@ import pytest
 import websockets
 
 from hil.foxglove_view import CHANNELS, decode_view
-from tests.bringup_util import start_hil, stop
+from tests.bringup_util import start_hil, stop, wait_run_json, wait_text
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
-async def _client(url: str, timeout_s: float) -> dict[str, Any]:
-    """Subscribe to every advertised channel; decode until the server closes (or timeout)."""
+async def _client(url: str, timeout_s: float, until_all: bool = False) -> dict[str, Any]:
+    """Subscribe to every advertised channel; decode until the server closes (or timeout;
+    ``until_all``: or every advertised channel has sent a message)."""
     info: dict[str, Any] = {}
     chans: dict[int, dict[str, Any]] = {}
     subs: dict[int, int] = {}
@@ -62,6 +64,8 @@ async def _client(url: str, timeout_s: float) -> dict[str, Any]:
                 c["schemaName"], enc, schema, c["encoding"], frame[13:]
             )
             got[c["topic"]] += 1
+            if until_all and len(got) == len(chans):
+                break
     return {"info": info, "channels": chans, "got": got, "decoded": decoded}
 
 
@@ -81,10 +85,30 @@ def test_run_view_serves_every_channel(tmp_path: Path, no_orphans: None) -> None
             time.sleep(0.05)
         url = json.loads(path.read_text())["url"]
         assert url.startswith("ws://127.0.0.1:")
-        res = asyncio.run(_client(url, timeout_s=90.0))
+        # `hil view` joins the same run from outside, on a port of its own.
+        wait_run_json(out, proc)
+        view_log = tmp_path / "view.log"
+        viewer = start_hil("view", "--run", str(out), "--port", "0", "--for", "120", log=view_log)
+        try:
+            wait_text(view_log, "ws://", 60.0, viewer)
+            m = re.search(r"ws://127\.0\.0\.1:\d+", view_log.read_text())
+            assert m is not None, view_log.read_text()
+
+            async def both() -> list[dict[str, Any]]:
+                return list(
+                    await asyncio.gather(
+                        _client(url, timeout_s=90.0), _client(m.group(0), 90.0, until_all=True)
+                    )
+                )
+
+            res, res_view = asyncio.run(both())
+        finally:
+            stop(viewer)
+        assert viewer.returncode == 0, view_log.read_text()  # SIGTERM: a clean stop
         assert proc.wait(timeout=60) == 0, (tmp_path / "hil.log").read_text()
     finally:
         stop(proc)
+    assert set(res_view["got"]) == {c.topic for c in CHANNELS}
     assert res["info"]["op"] == "serverInfo"
     assert res["info"]["capabilities"] == []  # read-only: no client publish, no parameters
     topics = {c["topic"] for c in res["channels"].values()}
