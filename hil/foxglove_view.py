@@ -451,9 +451,7 @@ class ViewBuilder:
     t_last_s: float = 0.0
     _next_planned: int = 0
     _mode: int | None = None
-    _link_up: int | None = None
-    _in_cone: int | None = None
-    _fix_valid: int | None = None
+    _flags: dict[str, int] = field(default_factory=dict)  # last link_up, in_cone, fix valid
     _bad_keys: dict[str, int] = field(default_factory=dict)
 
     # -- events -------------------------------------------------------------------------------
@@ -492,13 +490,15 @@ class ViewBuilder:
         return [self.log(t, "ERROR", key, f"undecodable payload #{n} on {key}: {reason}")]
 
     def _transition(
-        self, t_s: float, attr: str, value: int, name: str, texts: tuple[str, str], level: str
+        self, t_s: float, flag: str, value: int, name: str, off: str, on: str
     ) -> list[ViewMessage]:
-        prev = getattr(self, attr)
-        setattr(self, attr, value)
+        """An event when ``flag`` changes: ``on`` (INFO) when it becomes 1, ``off`` (WARNING)
+        when it becomes 0; nothing for the first value seen."""
+        prev = self._flags.get(flag)
+        self._flags[flag] = value
         if prev is None or prev == value:
             return []
-        return [self.log(t_s, "INFO" if value else level, name, texts[1 if value else 0])]
+        return [self.log(t_s, "INFO" if value else "WARNING", name, on if value else off)]
 
     # -- messages -----------------------------------------------------------------------------
     def on_message(self, msg: Message) -> list[ViewMessage]:
@@ -582,8 +582,8 @@ class ViewBuilder:
         out = [_json(CH_FIX, t, _finite(doc)), ViewMessage(CH_FIX_POSE, t, pose.encode())]
         reason = _enum_name(FixReasonCode, msg.reason)
         out += self._transition(
-            t, "_fix_valid", int(msg.valid), "localizer",
-            (f"fixes invalid ({reason})", "fixes valid again"), "WARNING",
+            t, "fix_valid", int(msg.valid), "localizer",
+            off=f"fixes invalid ({reason})", on="fixes valid again",
         )  # fmt: skip
         return out
 
@@ -595,13 +595,12 @@ class ViewBuilder:
         doc["psi_deg"] = math.degrees(msg.psi_rad)
         out = [_json(CH_LINK, t, _finite(doc))]
         out += self._transition(
-            t, "_in_cone", int(msg.in_cone), "modem",
-            ("AUV left the connectivity cone", "AUV entered the connectivity cone"), "WARNING",
+            t, "in_cone", int(msg.in_cone), "modem",
+            off="AUV left the connectivity cone", on="AUV entered the connectivity cone",
         )  # fmt: skip
         out += self._transition(
-            t, "_link_up", int(msg.link_up), "modem",
-            ("optical link down", f"optical link up ({msg.bitrate_bps / 1e6:.1f} Mbit/s)"),
-            "WARNING",
+            t, "link_up", int(msg.link_up), "modem",
+            off="optical link down", on=f"optical link up ({msg.bitrate_bps / 1e6:.1f} Mbit/s)",
         )  # fmt: skip
         return out
 
