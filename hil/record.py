@@ -17,6 +17,13 @@ as it crossed the network, with
 
 Payloads that are not valid messages (injected faults, a device in bring-up) are recorded too,
 on their key's channel, with ``publish_time`` 0 when their header cannot be read.
+
+Beside these raw channels the recorder writes the **decoded view** of the run
+(:mod:`hil.foxglove_view`: poses, scene, transforms, fixes, thrust, link, acoustic buffers,
+events), channels whose names start with ``/``, schema encoding ``protobuf`` (Foxglove schemas)
+or ``jsonschema``, message encoding ``protobuf`` or ``json``, ``log_time`` = the recording's
+start (wall clock, Unix ns, metadata record ``view``) + the message's simulated ``t_s``, so
+Foxglove plays them at simulated speed. :func:`read_mcap` reads only the raw channels.
 """
 
 from __future__ import annotations
@@ -39,8 +46,9 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from hil.foxglove_view import ViewBuilder, ViewMessage
 from hil.launcher import RunOptions
-from shared.bus import BusConfig, zenoh_config
+from shared.bus import BusConfig, query_json, zenoh_config
 from shared.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -48,10 +56,15 @@ from shared.protocol import (
     MESSAGE_TYPES,
     TOPICS,
     TOPICS_BY_ID,
+    BeaconParams,
+    ClockTick,
+    DataChunk,
     DecodeError,
     Done,
     Message,
+    alive_key,
     decode,
+    status_key,
 )
 from shared.protocol_doc import message_table
 from shared.security import SecurityConfig
@@ -130,6 +143,7 @@ class McapLog:
         self._writer.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._view_channels: dict[str, int] = {}
         self.counts: Counter[str] = Counter()
         self.closed = False
 
@@ -177,6 +191,27 @@ class McapLog:
         )
         self.counts[key] += 1
 
+    def write_view(self, items: Iterable[ViewMessage], epoch_ns: int) -> None:
+        """Append decoded view messages (log time ``epoch_ns`` + their simulated time)."""
+        for vm in items:
+            ch = vm.channel
+            cid = self._view_channels.get(ch.topic)
+            if cid is None:
+                sid = self._schemas.get(ch.schema_name)
+                if sid is None:
+                    sid = self._schemas[ch.schema_name] = self._writer.register_schema(
+                        name=ch.schema_name, encoding=ch.schema_encoding, data=ch.schema_data
+                    )
+                cid = self._view_channels[ch.topic] = self._writer.register_channel(
+                    topic=ch.topic,
+                    message_encoding=ch.message_encoding,
+                    schema_id=sid,
+                    metadata={"view": "decoded"},
+                )
+            t_ns = epoch_ns + max(round(vm.t_s * 1e9), 0)
+            self._writer.add_message(channel_id=cid, log_time=t_ns, data=vm.data, publish_time=t_ns)
+            self.counts[ch.topic] += 1
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
@@ -203,6 +238,9 @@ class Recorder:
         What to record instead of ``prefix/vehicle/**``.
     security : SecurityConfig, optional
         A secure run: the recorder's certificate (docs/security.md).
+    view : ViewBuilder or None, optional
+        Converter of the decoded channels (default: one with the paper's geometry);
+        ``False`` records the raw channels only.
     """
 
     def __init__(
@@ -214,6 +252,7 @@ class Recorder:
         metadata: dict[str, str] | None = None,
         key_expr: str | None = None,
         security: SecurityConfig | None = None,
+        view: ViewBuilder | bool | None = None,
     ) -> None:
         self.path = Path(path)
         self.security = security
@@ -235,6 +274,13 @@ class Recorder:
         self._dones: dict[str, Done] = {}
         self._key_counts: Counter[str] = Counter()
         self.error: BaseException | None = None
+        self.view: ViewBuilder | None = (
+            None if view is False else view if isinstance(view, ViewBuilder) else ViewBuilder()
+        )
+        self.view_s = 0.0  # CPU time spent converting and writing the decoded channels
+        self._epoch_ns = time.time_ns()
+        self._alive_sub: Any = None
+        self.closing = False  # set once the run is being stopped: services leaving is expected
 
     @property
     def received(self) -> int:
@@ -246,6 +292,9 @@ class Recorder:
         self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in stop()
         self._log = McapLog(self._stream)
         self._log.metadata("run", self.meta)
+        self._epoch_ns = time.time_ns()
+        if self.view is not None:
+            self._log.metadata("view", {"epoch_ns": str(self._epoch_ns), "time": "epoch_ns + t_s"})
         # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
         cfg = BusConfig(
             prefix=self.prefix,
@@ -267,7 +316,19 @@ class Recorder:
             put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
         self._sub = self._session.declare_subscriber(self.key_expr, on_sample)
+        if self.view is not None:
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                up = sample.kind == zenoh.SampleKind.PUT
+                put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
+
+            self._alive_sub = self._session.liveliness().declare_subscriber(
+                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
+            )
         self._barrier()
+        if self._wait_linked():
+            self._barrier()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -278,6 +339,22 @@ class Recorder:
             for _reply in self._session.get(f"@/{zid}/router", timeout=2.0):
                 pass
 
+    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
+        """Wait until this session has a direct link to every service that answers its status
+        query (peers publish to each other directly: until the link is up, a service may not
+        yet know of our subscription and its first messages would miss us). Returns whether
+        there were services to wait for."""
+        assert self._session is not None
+        info = self._session.info
+        key = status_key(self.prefix, self.vehicle, "*")
+        deadline = time.monotonic() + timeout_s
+        zids = {str(r["zid"]) for r in query_json(self._session, key, 1.0) if r.get("zid")}
+        while zids and time.monotonic() < deadline:
+            if zids <= {str(z) for z in info.peers_zid()}:
+                break
+            time.sleep(0.01)
+        return bool(zids)
+
     def _write_loop(self) -> None:
         assert self._log is not None
         log = self._log
@@ -287,7 +364,16 @@ class Recorder:
                 return
             key, payload, t_ns = item
             try:
+                if key in (_ALIVE, _GONE):
+                    if self.view is not None:
+                        events = self.view.on_service(payload.decode(), key == _ALIVE, self.closing)
+                        log.write_view(events, self._epoch_ns)
+                    continue
                 log.write(key, payload, t_ns)
+                if self.view is not None:
+                    t0 = time.thread_time()
+                    log.write_view(view_of(self.view, key, payload), self._epoch_ns)
+                    self.view_s += time.thread_time() - t0
             except Exception as exc:  # keep the run going; stop() reports it
                 self.error = exc
                 return
@@ -331,6 +417,9 @@ class Recorder:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
+            self._alive_sub = None
         if self._thread is not None:
             self._q.put(None)
             self._thread.join(timeout=30.0)
@@ -344,6 +433,24 @@ class Recorder:
             self._session.close()
             self._session = None
         return self._received
+
+
+_ALIVE = "\x00alive"
+_GONE = "\x00gone"
+_NOT_VIEWED = (Done, ClockTick, BeaconParams, DataChunk)
+
+
+def view_of(view: ViewBuilder, key: str, payload: bytes) -> list[ViewMessage]:
+    """The decoded view messages of one raw payload received on ``key`` (see hil.foxglove_view)."""
+    _p, _v, suffix = split_key(key)
+    cls = message_class_for(suffix)
+    if cls is None or cls in _NOT_VIEWED:
+        return []
+    try:
+        msg = decode(payload, cls)
+    except DecodeError as exc:
+        return view.on_undecodable(key, str(exc), header_time_s(payload))
+    return view.on_message(msg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -390,6 +497,8 @@ def read_mcap(path: Path) -> Recording:
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != ENCODING:
+                continue  # a decoded view channel (hil.foxglove_view), not a wire message
             _p, _v, suffix = split_key(channel.topic)
             msgs.append(
                 Recorded(
@@ -554,18 +663,23 @@ def load_json_meta(rec: Recording, name: str) -> Any:
 
 @contextlib.contextmanager
 def recording_run(
-    path: Path | None, opts: RunOptions, metadata: dict[str, str] | None = None
+    path: Path | None,
+    opts: RunOptions,
+    metadata: dict[str, str] | None = None,
+    view: ViewBuilder | bool | None = None,
+    holder: list[Recorder] | None = None,
 ) -> Iterator[RunOptions]:
     """``opts`` extended to record the run to ``path`` (unchanged when ``path`` is None).
 
     The recorder joins once every service is alive (``on_ready``) and, before the launcher
     stops anything, waits until it holds every message the last dones account for
-    (``before_stop``); the file is finished on every exit path.
+    (``before_stop``); the file is finished on every exit path. ``view``: the converter of
+    the decoded channels (None: the paper's geometry; False: raw channels only).
     """
     if path is None:
         yield opts
         return
-    holder: list[Recorder] = []
+    holder = [] if holder is None else holder  # the caller may pass a list to look at them
     meta = dict(metadata or {})
 
     def on_ready(locator: str) -> None:
@@ -574,7 +688,13 @@ def recording_run(
         # A secure run: join with the record identity from the run's keys (run.json).
         security = target_security(read_run_json(opts.out_dir), None, "record")
         rec = Recorder(
-            path, (locator,), opts.prefix, opts.vehicle, metadata=meta, security=security
+            path,
+            (locator,),
+            opts.prefix,
+            opts.vehicle,
+            metadata=meta,
+            security=security,
+            view=view,
         )
         rec.start()
         holder.append(rec)
@@ -586,6 +706,7 @@ def recording_run(
             opts.before_stop()
         for rec in holder:
             rec.settle(3.0)
+            rec.closing = True
 
     try:
         yield dataclasses.replace(opts, on_ready=on_ready, before_stop=before_stop)

@@ -8,10 +8,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
+from hil.foxglove_view import ViewBuilder, geometry_from_scenario, planned_events
 from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario
+from hil.view import viewing_run
 from shared.config import to_mapping
 from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.names import SERVICES
@@ -138,6 +140,11 @@ def summary_table(doc: dict[str, Any]) -> str:
         ("mean bit rate", fmt(doc["mean_bitrate_bps"] / 1e6, " Mbit/s")),
         ("localisation RMSE", fmt(doc["loc_rmse_m"], " m")),
         (
+            "restarts / watchdog trips",
+            f"{fmt(doc.get('restarts'))} / {fmt(doc.get('watchdog_trips'))}",
+        ),
+        ("link outage after t_a", fmt(doc.get("link_outage_s"), " s")),
+        (
             "simulated / wall",
             f"{doc['sim_s']:g} s / {doc['wall_s']:.2f} s "
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
@@ -165,11 +172,14 @@ def execute(
     listen: tuple[str, ...] = (),
     secure: bool = False,
     keys: Path | None = None,
+    view_port: int | None = None,
+    view_host: str = "127.0.0.1",
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/record.py); ``secure``:
     mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
-    (docs/security.md)."""
+    (docs/security.md); with ``view_port``, the run live over the Foxglove WebSocket protocol
+    (hil/view.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
@@ -178,8 +188,13 @@ def execute(
     if secure:
         opts = replace(opts, secure=True, keys_dir=keys)
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
-    with recording_run(record, opts, meta) as rec_opts:
-        rec = run_scenario(sc, rec_opts)
+    view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    with (
+        recording_run(record, opts, meta, view=view) as rec_opts,
+        viewing_run(view_port, rec_opts, live, view_host) as run_opts,
+    ):
+        rec = run_scenario(sc, run_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
@@ -191,6 +206,7 @@ def execute(
         {sc.controller.law: series},
         sc,
         title=f"{sc.name}: {sc.controller.law}, {sc.clock}, seed {sc.seed}",
+        events=rec.service_events,
     )
     return doc
 

@@ -19,7 +19,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "and write metrics.json, series.csv, figure.png and the logs to --out."
         ),
     )
-    p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
+    p.add_argument(
+        "scenario",
+        help="a YAML file, or a built-in name such as nominal (`hil scenarios` lists them all)",
+    )
     p.add_argument("--controller", choices=["pd", "mpc"], help="control law (default: scenario's)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: lockstep)")
     p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
@@ -59,6 +62,21 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="DIR",
         help="--secure with an enrolled key folder (`hil keys init DIR`); default: a fresh "
         "set in OUT/keys/",
+    )
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=8765,
+        metavar="PORT",
+        help="serve the run live to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; "
+        "0: a free port, written to OUT/view.json); see docs/viewing.md",
+    )
+    p.add_argument(
+        "--view-host",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="where --view listens (default 127.0.0.1: this machine only)",
     )
     p.set_defaults(func=run)
 
@@ -131,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
             listen=tuple(args.listen),
             secure=secure,
             keys=args.keys,
+            view_port=args.view,
+            view_host=args.view_host,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
