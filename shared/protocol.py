@@ -519,6 +519,135 @@ class DataChunk(Message):
         _in("n_bytes", self.n_bytes, 0, MAX_CHUNK_BYTES)
 
 
+# ---------------------------------------------------------------------------------------------
+# Optical data offload (selective-repeat ARQ over the optical link; docs/protocol.md#offload)
+
+MAX_FRAMES = 1000
+MAX_FRAME_PAYLOAD_BYTES = 1 << 21
+FRAME_FLAG_PAYLOAD = 0x01
+TRANSFER_FILE = 1
+TRANSFER_SYNTHETIC = 2
+ACK_OPEN = 0
+ACK_VERIFIED = 1
+ACK_FAILED = 2
+
+
+@dataclass(frozen=True, eq=False)
+class OpticalFrames(Message):
+    """Frames that crossed the optical channel in one period (AUV modem to ship modem).
+
+    ``frames`` rows are ``[transfer_id, frame_index, n_bytes, flags]``: frame ``i`` of a
+    transfer holds bytes ``[i * frame_bytes, i * frame_bytes + n_bytes)``; ``flags`` bit 0 says
+    its payload follows (file sources); without it (synthetic sources) the receiver rebuilds the
+    bytes from the transfer's seed. ``digest`` is each frame's BLAKE2b-64 of its bytes,
+    ``t_avail_s`` when its last byte was in the AUV's storage (for latency). After the arrays,
+    ``payload_bytes`` bytes: the payloads of the frames with bit 0 set, in row order.
+    """
+
+    TYPE_ID = 13
+    FIELDS = (("n_frames", "H"), ("payload_bytes", "I"), ("line_rate_bps", "d"))
+    ARRAYS = (
+        ("frames", "<u4", ("n_frames", 4)),
+        ("digest", "<u8", ("n_frames",)),
+        ("t_avail_s", "<f8", ("n_frames",)),
+    )
+    n_frames: int = 0
+    payload_bytes: int = 0
+    line_rate_bps: float = 0.0
+    frames: npt.NDArray[np.uint32] = dataclasses.field(
+        default_factory=lambda: np.zeros((0, 4), np.uint32)
+    )
+    digest: npt.NDArray[np.uint64] = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.uint64)
+    )
+    t_avail_s: npt.NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    payload: bytes = b""
+
+    def encode(self) -> bytes:
+        return Message.encode(self) + bytes(self.payload)
+
+    def validate(self) -> None:
+        _in("n_frames", self.n_frames, 0, MAX_FRAMES)
+        _in("line_rate_bps", self.line_rate_bps, 0.0, 1e12)
+        lengths = self.frames[:, 2].astype(np.int64)
+        if np.any(lengths <= 0) or np.any(lengths > MAX_FRAME_PAYLOAD_BYTES):
+            raise DecodeError(f"frame n_bytes must be in [1, {MAX_FRAME_PAYLOAD_BYTES}]")
+        carried = int(lengths[(self.frames[:, 3] & FRAME_FLAG_PAYLOAD) != 0].sum())
+        if carried != self.payload_bytes:
+            raise DecodeError(
+                f"frames with payload say {carried} bytes, payload_bytes is {self.payload_bytes}"
+            )
+
+    def __eq__(self, other: object) -> bool:
+        return _eq_with_arrays(self, other)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameAck(Message):
+    """Selective acknowledgement from the ship modem (on the return channel).
+
+    ``entries`` rows are ``[transfer_id, next_index, state, n_ranges]``: every frame below
+    ``next_index`` has been delivered in order; ``state`` is 0 (open), 1 (verified by SHA-256)
+    or 2 (failed); the entry's next ``n_ranges`` rows of ``ranges`` are ``[first, end)`` frame
+    indices held (journaled) beyond ``next_index``. ``t_s`` is when the ack was sent.
+    """
+
+    TYPE_ID = 14
+    FIELDS = (("n_entries", "H"), ("n_ranges", "H"))
+    ARRAYS = (("entries", "<u4", ("n_entries", 4)), ("ranges", "<u4", ("n_ranges", 2)))
+    n_entries: int = 0
+    n_ranges: int = 0
+    entries: npt.NDArray[np.uint32] = dataclasses.field(
+        default_factory=lambda: np.zeros((0, 4), np.uint32)
+    )
+    ranges: npt.NDArray[np.uint32] = dataclasses.field(
+        default_factory=lambda: np.zeros((0, 2), np.uint32)
+    )
+
+    def validate(self) -> None:
+        if int(self.entries[:, 3].astype(np.int64).sum()) != self.n_ranges:
+            raise DecodeError("the entries' n_ranges do not add up to n_ranges")
+        if np.any(self.entries[:, 2] > ACK_FAILED):
+            raise DecodeError("entry state must be 0, 1 or 2")
+        if np.any(self.ranges[:, 0] >= self.ranges[:, 1]):
+            raise DecodeError("every range must have first < end")
+
+    def __eq__(self, other: object) -> bool:
+        return _eq_with_arrays(self, other)
+
+
+@dataclass(frozen=True)
+class TransferInfo(Message):
+    """A transfer's manifest (AUV modem to ship modem): what it is and, once closed, its size
+    and SHA-256. ``kind`` 1 = file (payload carried), 2 = synthetic (bytes of frame ``i`` are
+    ``numpy.random.default_rng([seed, transfer_id, i]).bytes(n)``)."""
+
+    TYPE_ID = 15
+    FIELDS = (
+        ("transfer_id", "I"),
+        ("kind", "B"),
+        ("closed", "B"),
+        ("frame_bytes", "I"),
+        ("size_bytes", "Q"),
+        ("seed", "Q"),
+        ("t_open_s", "d"),
+        ("sha256", "32s"),
+    )
+    transfer_id: int = 0
+    kind: int = TRANSFER_SYNTHETIC
+    closed: int = 0
+    frame_bytes: int = 16384
+    size_bytes: int = 0
+    seed: int = 0
+    t_open_s: float = 0.0
+    sha256: bytes = bytes(32)
+
+    def validate(self) -> None:
+        _in("kind", self.kind, TRANSFER_FILE, TRANSFER_SYNTHETIC)
+        _in("closed", self.closed, 0, 1)
+        _in("frame_bytes", self.frame_bytes, 1, MAX_FRAME_PAYLOAD_BYTES)
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.TYPE_ID: cls
     for cls in (
@@ -534,6 +663,9 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
         ThrustCommand,
         LinkStatus,
         DataChunk,
+        OpticalFrames,
+        FrameAck,
+        TransferInfo,
     )
 }
 
@@ -640,6 +772,13 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
             raise DecodeError(f"DataChunk says {kwargs['n_bytes']} bytes, got {n - offset}")
         kwargs["data"] = bytes(buf[offset:])
         offset = n
+    elif cls is OpticalFrames:
+        if n - offset != kwargs["payload_bytes"]:
+            raise DecodeError(
+                f"OpticalFrames says {kwargs['payload_bytes']} payload bytes, got {n - offset}"
+            )
+        kwargs["payload"] = bytes(buf[offset:])
+        offset = n
     if offset != n:
         raise DecodeError(f"{n - offset} trailing bytes after {cls.__name__}")
     msg = cls(**kwargs)
@@ -683,6 +822,9 @@ TOPICS: dict[str, Topic] = {
         Topic(10, "link", "modem/link", LinkStatus, "modem", 20.0, truth=True),
         Topic(11, "data_tx", "modem/tx", DataChunk, "app", 0.0),
         Topic(12, "data_rx", "modem/rx", DataChunk, "modem", 0.0),
+        Topic(13, "frames", "modem/frames", OpticalFrames, "modem", 20.0, doc="optical data"),
+        Topic(14, "ack", "modem/ack", FrameAck, "ship_modem", 1.0, doc="return channel"),
+        Topic(15, "transfer", "modem/transfer", TransferInfo, "modem", 0.0, doc="manifests"),
     )
 }
 """Every data topic. ``truth`` topics carry ground truth: only the acoustic channel, the

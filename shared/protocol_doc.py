@@ -13,6 +13,7 @@ from shared.protocol import HEADER_SIZE, MESSAGE_TYPES, TOPICS, Message
 _C_TYPES = {
     "B": "uint8", "H": "uint16", "I": "uint32", "Q": "uint64", "d": "float64",
     "<u4": "uint32", "<f8": "float64", "<i2": "int16", "<f4": "float32",
+    "<u8": "uint64", "32s": "uint8[32]",
 }
 
 _TRAILERS = {
@@ -21,6 +22,10 @@ _TRAILERS = {
         "channel-major: all of hydrophone 1, then 2, 3, 4 |"
     ),
     "DataChunk": "| 24 | data | uint8 | n_bytes bytes |",
+    "OpticalFrames": (
+        "| next | payload | uint8 | payload_bytes bytes: the frames with flags bit 0, in row "
+        "order |"
+    ),
 }
 
 

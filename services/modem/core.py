@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import brentq
-from scipy.special import erfcinv
+from scipy.special import erfc, erfcinv
 
 from shared.config import require
 
@@ -720,11 +720,135 @@ def link_budget(
     )
 
 
+# --------------------------------------------------------------------------------------------
+# Packet-level channel: frame errors from the same budget (DESIGN.md, last bullets)
+# --------------------------------------------------------------------------------------------
+
+#: Line rates a modem can pick from (bit/s), as real optical modems offer a ladder of rates.
+DEFAULT_LINE_RATES_BPS: tuple[float, ...] = (
+    1e6, 2e6, 5e6, 1e7, 2e7, 5e7, 1e8, 2e8, 5e8, 1e9,
+)
+
+
+def root_gap_per_s(p_r_w: ArrayLike, cfg: OpticalLinkConfig) -> FloatArray:
+    """``sqrt(n_s + n_n) - sqrt(n_n)`` of the photon-counting receiver, sqrt(1/s).
+
+    Parameters
+    ----------
+    p_r_w : array_like, shape (...)
+        Received optical power, W.
+    cfg : OpticalLinkConfig
+        With ``background_radiance`` resolved or None (then calibrated).
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Computed as ``n_s / (sqrt(n_s + n_n) + sqrt(n_n))`` (no cancellation when
+        ``n_s << n_n``); the bit rate at the target BER is ``root_gap**2 / Q**2``.
+    """
+    n_s = cfg.responsivity_a_per_w * np.clip(np.asarray(p_r_w, dtype=float), 0.0, None) / Q_E_C
+    n_n = noise_count_rate_per_s(resolved_background_radiance(cfg), cfg)
+    if n_n <= 0.0:
+        return np.asarray(np.sqrt(n_s), dtype=float)
+    return np.asarray(n_s / (np.sqrt(n_s + n_n) + math.sqrt(n_n)), dtype=float)
+
+
+def line_ber(root_gap: ArrayLike, line_rate_bps: ArrayLike) -> FloatArray:
+    """Bit error rate of OOK at a line rate ``B`` (DESIGN.md).
+
+    At ``B`` bit/s the counts per bit are ``n_s / B`` and ``n_n / B``, so
+    ``Q(B) = (sqrt(n_s + n_n) - sqrt(n_n)) / sqrt(B)`` and ``BER(B) = erfc(Q / sqrt(2)) / 2``.
+
+    Parameters
+    ----------
+    root_gap : array_like, shape (...)
+        ``sqrt(n_s + n_n) - sqrt(n_n)`` from :func:`root_gap_per_s`, sqrt(1/s).
+    line_rate_bps : array_like, shape (...)
+        Line rate ``B`` > 0, bit/s (broadcast with ``root_gap``).
+
+    Returns
+    -------
+    ndarray, shape broadcast(...)
+        BER in (0, 0.5]; 0.5 without signal. At ``B`` = :func:`bitrate_bps` it is ``cfg.ber``.
+    """
+    q = np.asarray(root_gap, dtype=float) / np.sqrt(np.asarray(line_rate_bps, dtype=float))
+    return np.asarray(0.5 * erfc(q / math.sqrt(2.0)), dtype=float)
+
+
+def frame_error_prob(ber: ArrayLike, frame_bits: int) -> FloatArray:
+    """Probability that a frame of ``frame_bits`` bits has at least one bit error.
+
+    ``1 - (1 - BER)**L`` (independent bit errors, no FEC), computed as
+    ``-expm1(L log1p(-BER))`` so that it stays exact for tiny BER.
+
+    Parameters
+    ----------
+    ber : array_like, shape (...)
+        Bit error rate in [0, 1).
+    frame_bits : int
+        Frame length ``L`` on the line (payload and header), bits, > 0.
+    """
+    require(frame_bits > 0, "frame_bits", "must be > 0")
+    b = np.clip(np.asarray(ber, dtype=float), 0.0, 1.0 - 1e-16)
+    return np.asarray(-np.expm1(frame_bits * np.log1p(-b)), dtype=float)
+
+
+@dataclass(frozen=True)
+class LineChoice:
+    """The line rate a modem picks for one period and what it implies.
+
+    Attributes
+    ----------
+    line_rate_bps : float
+        Chosen rung of the ladder, bit/s (0: nothing is worth sending).
+    ber : float
+        Bit error rate at that rate.
+    frame_error_prob : float
+        Loss probability of one frame at that rate.
+    """
+
+    line_rate_bps: float
+    ber: float
+    frame_error_prob: float
+
+
+def choose_line_rate(
+    root_gap: float, frame_bits: int, ladder_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS
+) -> LineChoice:
+    """Rung of the rate ladder with the largest expected frame goodput ``B (1 - FER(B))``.
+
+    Parameters
+    ----------
+    root_gap : float
+        ``sqrt(n_s + n_n) - sqrt(n_n)`` at the receiver, sqrt(1/s).
+    frame_bits : int
+        Frame length on the line, bits.
+    ladder_bps : tuple of float
+        Available line rates, bit/s.
+
+    Returns
+    -------
+    LineChoice
+        Rate 0 (and frame loss 1) when no rung delivers a frame with probability above 1e-6:
+        the modem then keeps quiet rather than send into a dead link (outside the cone).
+    """
+    rates = np.asarray(ladder_bps, dtype=float)
+    ber = line_ber(root_gap, rates)
+    fer = frame_error_prob(ber, frame_bits)
+    good = rates * (1.0 - fer)
+    i = int(np.argmax(good))
+    if 1.0 - fer[i] < 1e-6:
+        return LineChoice(0.0, 0.5, 1.0)
+    return LineChoice(float(rates[i]), float(ber[i]), float(fer[i]))
+
+
 __all__ = [
+    "DEFAULT_LINE_RATES_BPS",
     "K_B_J_PER_K",
     "Q_E_C",
     "Cone",
     "LinkArrays",
+    "LineChoice",
     "LinkState",
     "OpticalLinkConfig",
     "background_current_a",
@@ -732,11 +856,14 @@ __all__ = [
     "bitrate_bps",
     "calibrate_background_radiance",
     "channel_loss",
+    "choose_line_rate",
     "concentrator_gain",
     "effective_area",
     "fov_solid_angle_sr",
+    "frame_error_prob",
     "lambert_order",
     "link_budget",
+    "line_ber",
     "link_budget_arrays",
     "noise_count_rate_per_s",
     "q_factor",
@@ -744,5 +871,6 @@ __all__ = [
     "received_power_dbw",
     "received_power_w",
     "resolved_background_radiance",
+    "root_gap_per_s",
     "solve_cone",
 ]
