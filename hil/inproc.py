@@ -7,7 +7,7 @@ does and hands it straight to the ``on_message`` of every service that reads the
 ``k`` steps the services in the lockstep order of ``docs/architecture.md``:
 
     ship, plant (its command is the controller's of tick k-1), acquisition, modem,
-    localizer, controller
+    ship_modem (its acks reach the modem at k+1), localizer, controller
 
 which is a topological order of the SAME_TICK dependencies, so each step sees exactly the
 messages the multi-process run lets it see (the Done put-count rule). The random streams are
@@ -25,13 +25,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hil.scenario import Scenario
+from hil.scenario import Scenario, service_config
 from services.acquisition.service import AcquisitionService
 from services.controller.service import ControllerService
 from services.localizer.service import LocalizerService
 from services.modem.service import ModemService
 from services.plant.service import PlantService
 from services.ship.service import ShipService
+from services.ship_modem.service import ShipModemService
 from shared import runtime as rt
 from shared.protocol import TOPICS, Message
 from shared.runtime import RuntimeConfig, Service
@@ -41,6 +42,7 @@ LOCKSTEP_ORDER: tuple[type[Service[Any]], ...] = (
     PlantService,
     AcquisitionService,
     ModemService,
+    ShipModemService,
     LocalizerService,
     ControllerService,
 )
@@ -120,7 +122,7 @@ def run_inproc(sc: Scenario, record: Sequence[str] = RECORDED) -> InprocRecord:
     runtime = RuntimeConfig(clock="lockstep", dt_s=sc.dt_s, seed=sc.seed)
     services: list[Service[Any]] = []
     for cls in LOCKSTEP_ORDER:
-        svc = cls(getattr(sc, cls.NAME), runtime, Outputs(router, cls.OUTPUTS))
+        svc = cls(service_config(sc, cls.NAME), runtime, Outputs(router, cls.OUTPUTS))
         services.append(svc)
         for topic in cls.INPUTS:
             router.readers.setdefault(topic, []).append(svc)

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -29,13 +30,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hil.scenario import Scenario
+from hil.scenario import Scenario, service_config
 from services.acquisition.service import AcquisitionService
 from services.controller.service import ControllerService
 from services.localizer.service import LocalizerService
 from services.modem.service import ModemService
 from services.plant.service import PlantService
 from services.ship.service import ShipService
+from services.ship_modem.service import ShipModemService
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import Supervisor
@@ -64,6 +66,7 @@ SERVICE_CLASSES: dict[str, type[Service[Any]]] = {
         LocalizerService,
         ControllerService,
         ModemService,
+        ShipModemService,
     )
 }
 RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
@@ -234,7 +237,7 @@ class Launcher:
         self._tick_pub.publish(ClockTick(seq=0, t_s=k * self.sc.dt_s, tick=k, dt_s=self.sc.dt_s))
 
     def _service_config(self, name: str) -> Any:
-        return getattr(self.sc, name)
+        return service_config(self.sc, name, (self.opts.out_dir / "offload").resolve())
 
     def _service_bus(self, locator: str) -> BusConfig:
         """Services are Zenoh peers: they reach the router, learn of each other from it and
@@ -627,6 +630,8 @@ class Launcher:
     def run(self) -> RunRecord:
         """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
         self.opts.out_dir.mkdir(parents=True, exist_ok=True)
+        # The offload journals of an earlier run in this directory are not this run's.
+        shutil.rmtree(self.opts.out_dir / "offload", ignore_errors=True)
         time.monotonic()
         try:
             locator = self._open_router()

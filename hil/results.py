@@ -277,18 +277,37 @@ def panel_pointing(a: Any, runs: dict[str, Series], sc: Scenario) -> None:
     a.legend(loc="best", fontsize=8)
 
 
-def plot_runs(path: Path, runs: dict[str, Series], sc: Scenario, title: str = "") -> None:
+def plot_runs(
+    path: Path,
+    runs: dict[str, Series],
+    sc: Scenario,
+    title: str = "",
+    data: tuple[dict[str, Any], dict[str, Any]] | None = None,
+) -> None:
     """Figure in the shape of the paper's Figs 11-13 (one colour per run in ``runs``).
 
     Panels: x-y trajectories of the ship and the AUV(s); link length d with the cone's slant
     height d_C; log10 of the bit rate with the 10 Mbps line; pointing error psi with Psi_C.
+    With ``data`` (metrics.json ``data`` and its series, hil/offload.py) a third row shows
+    the optical data offload.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(2, 2, figsize=(11, 8.5))
+    if data is not None:
+        fig, ax = plt.subplots(3, 2, figsize=(11, 12.5))
+        from hil.offload import panel_data
+
+        gs = ax[2, 0].get_gridspec()
+        ax[2, 0].remove()
+        ax[2, 1].remove()
+        wide = fig.add_subplot(gs[2, :])
+        panel_data(wide, data[1], data[0])
+        wide.set_title("optical data offload")
+    else:
+        fig, ax = plt.subplots(2, 2, figsize=(11, 8.5))
     panel_xy(ax[0, 0], runs)
     ax[0, 0].set_title("trajectories (x-y)")
     panel_link_length(ax[0, 1], runs, sc)

@@ -143,6 +143,10 @@ def summary_table(doc: dict[str, Any]) -> str:
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
         ),
     ]
+    if doc.get("data"):
+        from hil.offload import summary_line
+
+        rows.append(("data offload", summary_line(doc["data"]) or "-"))
     w = max(len(r[0]) for r in rows)
     lines = [f"  {k:<{w}}  {v}" for k, v in rows]
     lines.append(f"  {'service':<12} {'pid':>8} {'published':>10} {'received':>10} {'rejected':>9}")
@@ -175,6 +179,9 @@ def execute(
     with recording_run(record, opts, meta) as rec_opts:
         rec = run_scenario(sc, rec_opts)
     doc, series = metrics_document(sc, rec)
+    offload = offload_accounting(sc, rec, series, out_dir)
+    if offload is not None:
+        doc["data"] = offload[0]
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
     dump_json(out_dir / "metrics.json", doc)
@@ -184,8 +191,24 @@ def execute(
         {sc.controller.law: series},
         sc,
         title=f"{sc.name}: {sc.controller.law}, {sc.clock}, seed {sc.seed}",
+        data=offload,
     )
     return doc
+
+
+def offload_accounting(
+    sc: Scenario, rec: RunRecord, series: Any, out_dir: Path
+) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """metrics.json ``data`` and the figure's data series of an offload run (hil/offload.py)."""
+    if not sc.offload.enabled:
+        return None
+    from hil.offload import data_metrics, data_series
+
+    jdir = Path(sc.offload.journal_dir) if sc.offload.journal_dir else out_dir / "offload"
+    data = data_metrics(
+        jdir, rec.statuses, rec.retired_statuses, series.t, series["bitrate_bps"]
+    )
+    return data, data_series(jdir)
 
 
 

@@ -15,9 +15,11 @@ from typing import Any, Literal
 from services.acquisition.service import AcquisitionConfig
 from services.controller.service import ControllerConfig
 from services.localizer.service import LocalizerServiceConfig
+from services.modem.offload import OffloadConfig
 from services.modem.service import ModemConfig
 from services.plant.service import PlantConfig
 from services.ship.service import ShipConfig
+from services.ship_modem.service import ShipModemConfig
 from shared.config import ConfigError, from_mapping, load_yaml, require
 from shared.faults import FaultSpec
 
@@ -47,6 +49,7 @@ class Scenario:
     localizer: LocalizerServiceConfig = field(default_factory=LocalizerServiceConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     modem: ModemConfig = field(default_factory=ModemConfig)
+    offload: OffloadConfig = field(default_factory=OffloadConfig)  # both modems' (issue 14)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     faults: FaultSpec = field(default_factory=FaultSpec)  # docs/faults.md
 
@@ -62,6 +65,11 @@ class Scenario:
             f"the control period must equal one buffer (n_samples / fs_hz = {window} s)",
         )
         require(self.stall_timeout_s > 0, "stall_timeout_s", "must be > 0")
+        require(
+            self.modem.offload == OffloadConfig(),
+            "modem.offload",
+            "set the offload in the scenario's top-level `offload` section",
+        )
 
     @property
     def disturbance_t_s(self) -> float | None:
@@ -73,9 +81,23 @@ class Scenario:
         return replace(self, **changes)
 
 
+def service_config(sc: Scenario, name: str, journal_dir: Path | None = None) -> Any:
+    """The config of service ``name`` in ``sc``: its section, and for the two modems the
+    top-level ``offload`` section (with ``journal_dir`` filled in when it is empty)."""
+    if name not in ("modem", "ship_modem"):
+        return getattr(sc, name)
+    off = sc.offload
+    if journal_dir is not None and not off.journal_dir and off.enabled:
+        off = replace(off, journal_dir=str(journal_dir))
+    if name == "modem":
+        return replace(sc.modem, offload=off)
+    return ShipModemConfig(offload=off)
+
+
 BUILTIN = (
     "nominal",
     "disturbance",
+    "offload",
     "faults_drop",
     "faults_latency",
     "faults_bursts",

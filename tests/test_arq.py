@@ -74,7 +74,7 @@ class Link:
 
     def step(self, k: int, slots: int, loss: float, dup: float, reorder: float) -> None:
         t = float(k)
-        for due, entries in [a for a in self.acks if a[0] <= k]:
+        for _due, entries in [a for a in self.acks if a[0] <= k]:
             self.tx.on_ack(entries)
         self.acks = [a for a in self.acks if a[0] > k]
         for f in self.tx.select(t, slots):

@@ -6,9 +6,15 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
-from services.modem.core import OpticalLinkConfig, link_budget, resolved_background_radiance
+from services.modem.core import (
+    OpticalLinkConfig,
+    link_budget,
+    resolved_background_radiance,
+    root_gap_per_s,
+)
+from services.modem.offload import OffloadConfig, OffloadSender
 from shared.config import require
-from shared.protocol import AuvState, DataChunk, LinkStatus, Message, ShipState
+from shared.protocol import AuvState, DataChunk, FrameAck, LinkStatus, Message, ShipState
 from shared.runtime import Outputs, RuntimeConfig, Service
 
 
@@ -23,6 +29,8 @@ class ModemConfig:
 
     optical: OpticalLinkConfig = field(default_factory=OpticalLinkConfig)
     queue_limit_bytes: int = 64 << 20
+    # Set from the scenario's top-level `offload` section (hil.scenario.service_config).
+    offload: OffloadConfig = field(default_factory=OffloadConfig)
 
     def __post_init__(self) -> None:
         require(self.queue_limit_bytes > 0, "queue_limit_bytes", "must be > 0")
@@ -32,9 +40,10 @@ class ModemService(Service[ModemConfig]):
     """Publishes the optical link status each period and forwards data while the link is up."""
 
     NAME = "modem"
-    INPUTS = ("ship_truth", "auv_truth", "data_tx")
-    OUTPUTS = ("link", "data_rx")
+    INPUTS = ("ship_truth", "auv_truth", "data_tx", "ack")
+    OUTPUTS = ("link", "data_rx", "frames", "transfer")
     SAME_TICK = ("ship", "plant")
+    PREV_TICK = ("ship_modem",)  # its acks of tick k-1
     REALTIME_TRIGGER = "auv_truth"
     CONFIG: ClassVar[type] = ModemConfig
 
@@ -53,12 +62,19 @@ class ModemService(Service[ModemConfig]):
         self.queue: deque[DataChunk] = deque()
         self.queued_bytes = 0
         self.counts = {"chunks_in": 0, "chunks_out": 0, "chunks_refused": 0}
+        # The offload's ARQ sender; rebuilt from its journal when this process is a restart.
+        self.offload = (
+            OffloadSender(cfg.offload, runtime.seed) if cfg.offload.enabled else None
+        )
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, ShipState):
             self.ship = msg
         elif isinstance(msg, AuvState):
             self.auv = msg
+        elif isinstance(msg, FrameAck):
+            if self.offload is not None:
+                self.offload.on_ack(msg, msg.t_s)
         elif isinstance(msg, DataChunk):
             if self.queued_bytes + msg.n_bytes > self.cfg.queue_limit_bytes:
                 self.counts["chunks_refused"] += 1
@@ -81,6 +97,10 @@ class ModemService(Service[ModemConfig]):
             self._deliver(t_s)
         else:
             self.credit_bits = 0.0
+        if self.offload is not None:
+            gap = float(root_gap_per_s(link.p_r_w, self.optical))
+            for topic, msg in self.offload.step(t_s, k, dt or self.runtime.dt_s, gap):
+                self.out.publish(topic, msg)
         self.out.publish(
             "link",
             LinkStatus(
@@ -107,4 +127,11 @@ class ModemService(Service[ModemConfig]):
             self.credit_bits = 0.0
 
     def status(self) -> dict[str, object]:
-        return {**self.counts, "queued_bytes": self.queued_bytes, "bits_delivered": self.bits}
+        st: dict[str, object] = {
+            **self.counts,
+            "queued_bytes": self.queued_bytes,
+            "bits_delivered": self.bits,
+        }
+        if self.offload is not None:
+            st["offload"] = self.offload.status()
+        return st

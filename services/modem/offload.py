@@ -1,0 +1,408 @@
+"""Optical data offload, AUV side: workload, storage, packet channel and ARQ sender together.
+
+:class:`OffloadSender` is what the modem service (``services/modem/service.py``) calls each
+period when the scenario's ``offload`` section is enabled:
+
+1. the **workload** (:class:`Workload`) adds what the source produced since the last period to
+   the AUV's storage (a file at ``start_s``, or a synthetic source at ``rate_bps``, cut into
+   transfers of ``transfer_bytes``); what does not fit under ``storage_limit_bytes`` is refused
+   and counted (``storage_overflow_bytes``), never dropped silently;
+2. acknowledgements that have come back over the return channel by now are applied (the
+   acoustic return delays each by ``ack_delay_s``; the optical return only works while the
+   optical link is up);
+3. the **packet channel** (``services.modem.core``): the modem picks the line rate of its
+   ladder with the best expected frame goodput from the received power, so the frame loss
+   follows the same link budget as the capacity; the period's frame slots are
+   ``line rate x dt / frame bits`` (fractions carried over);
+4. the **ARQ sender** fills the slots (timed-out retransmissions first, then new frames), and
+   each frame is lost with the frame error probability at that rate (seeded per tick, so a
+   restart does not change the channel's draws);
+5. the frames that got through are put on ``modem/frames`` in messages of at most
+   ``max_frames_per_message`` frames. For synthetic sources only descriptors and digests cross
+   the bus (the receiver rebuilds the bytes from the transfer's seed), so a 50 MB offload does
+   not mean 50 MB of messages; a file's bytes really cross, and verify.
+
+Everything is deterministic in lockstep given the scenario seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from services.modem.arq import (
+    KIND_FILE,
+    KIND_SYNTHETIC,
+    STATE_FAILED,
+    STATE_VERIFIED,
+    ArqSender,
+    FileJournal,
+    FrameOut,
+    Journal,
+    MemoryJournal,
+)
+from services.modem.core import DEFAULT_LINE_RATES_BPS, LineChoice, choose_line_rate
+from shared.config import require
+from shared.protocol import (
+    FRAME_FLAG_PAYLOAD,
+    FrameAck,
+    Message,
+    OpticalFrames,
+    TransferInfo,
+)
+
+
+@dataclass(frozen=True)
+class OffloadConfig:
+    """The scenario's ``offload`` section: what to send, the AUV's storage, link layer, ARQ.
+
+    Attributes
+    ----------
+    enabled : bool
+        Off by default: the modems then only do the link budget.
+    source : {"synthetic", "file"}
+        A synthetic source (incompressible bytes defined by the seed) or a file.
+    file_path : str
+        The file to send (``source: file``), offered whole at ``start_s``.
+    rate_bps : float
+        Synthetic: rate at which the source produces data, bit/s (a sidescan sonar: 20e6);
+        0 puts all of ``total_bytes`` into storage at ``start_s``.
+    total_bytes : int
+        Synthetic: how much the source produces in all.
+    transfer_bytes : int
+        Synthetic: the source's output is cut into transfers (files) of this size.
+    start_s : float
+        When the source starts.
+    storage_limit_bytes : int
+        The AUV's storage for data not yet acknowledged; beyond it the source is refused.
+    frame_bytes, frame_header_bytes : int
+        Payload per frame and the line overhead per frame (header, CRC).
+    line_rates_bps : tuple of float
+        The modem's rate ladder.
+    window_frames : int
+        Most frames in flight (sent, unacknowledged).
+    rto_s : float or None
+        Retransmission timeout; None: ``ack_interval_s + ack_delay_s + 1 s`` (acoustic) or
+        ``0.5 s`` (optical).
+    return_channel : {"acoustic", "optical"}
+        Where acknowledgements go back: the slow acoustic link (an ack every
+        ``ack_interval_s``, arriving ``ack_delay_s`` later) or the optical link (every period,
+        no delay, lost while the link is down).
+    ack_interval_s, ack_delay_s : float
+        Acoustic return: period and delay of acknowledgements.
+    ack_max_ranges : int
+        Most selective ranges per acknowledgement (an acoustic packet is small).
+    manifest_interval_s : float
+        Manifests of unverified transfers are repeated this often while the link is up.
+    max_frames_per_message : int
+        Frames per ``modem/frames`` message (a file source's payload rides in it).
+    journal_dir : str
+        Where both ends keep their journals and the ship its received files; ``hil run`` sets
+        ``OUT/offload``. Empty: journals in memory (a restart then loses the state).
+    fsync : bool
+        fsync the journals at every flush (survive a power cut, not only a process kill).
+    """
+
+    enabled: bool = False
+    source: Literal["synthetic", "file"] = "synthetic"
+    file_path: str = ""
+    rate_bps: float = 20e6
+    total_bytes: int = 50_000_000
+    transfer_bytes: int = 50_000_000
+    start_s: float = 0.0
+    storage_limit_bytes: int = 64 << 20
+    frame_bytes: int = 16384
+    frame_header_bytes: int = 32
+    line_rates_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS
+    window_frames: int = 4096
+    rto_s: float | None = None
+    return_channel: Literal["acoustic", "optical"] = "acoustic"
+    ack_interval_s: float = 1.0
+    ack_delay_s: float = 0.5
+    ack_max_ranges: int = 64
+    manifest_interval_s: float = 1.0
+    max_frames_per_message: int = 256
+    journal_dir: str = ""
+    fsync: bool = False
+
+    def __post_init__(self) -> None:
+        require(self.rate_bps >= 0, "rate_bps", "must be >= 0 bit/s")
+        require(self.total_bytes > 0, "total_bytes", "must be > 0")
+        require(self.transfer_bytes > 0, "transfer_bytes", "must be > 0")
+        require(self.start_s >= 0, "start_s", "must be >= 0 s")
+        require(self.storage_limit_bytes > 0, "storage_limit_bytes", "must be > 0")
+        require(0 < self.frame_bytes <= 1 << 20, "frame_bytes", "must be in (0, 1 MiB]")
+        require(self.frame_header_bytes >= 0, "frame_header_bytes", "must be >= 0")
+        require(
+            len(self.line_rates_bps) > 0 and all(r > 0 for r in self.line_rates_bps),
+            "line_rates_bps",
+            "must be a non-empty list of rates > 0 bit/s",
+        )
+        require(self.window_frames > 0, "window_frames", "must be > 0")
+        require(self.rto_s is None or self.rto_s > 0, "rto_s", "must be > 0 s or null")
+        require(self.ack_interval_s > 0, "ack_interval_s", "must be > 0 s")
+        require(self.ack_delay_s >= 0, "ack_delay_s", "must be >= 0 s")
+        require(0 < self.ack_max_ranges <= 1000, "ack_max_ranges", "must be in [1, 1000]")
+        require(self.manifest_interval_s > 0, "manifest_interval_s", "must be > 0 s")
+        require(
+            0 < self.max_frames_per_message <= 1000,
+            "max_frames_per_message",
+            "must be in [1, 1000]",
+        )
+        require(
+            not (self.enabled and self.source == "file" and not self.file_path),
+            "file_path",
+            "source: file needs a file_path",
+        )
+        if self.enabled and self.source == "file":
+            path = Path(self.file_path)
+            require(path.is_file(), "file_path", f"no such file {self.file_path}")
+            size = path.stat().st_size
+            require(
+                0 < size <= self.storage_limit_bytes,
+                "file_path",
+                f"{self.file_path} has {size} bytes: must be > 0 and fit the AUV's storage "
+                f"(storage_limit_bytes {self.storage_limit_bytes})",
+            )
+
+    @property
+    def retransmission_timeout_s(self) -> float:
+        if self.rto_s is not None:
+            return self.rto_s
+        if self.return_channel == "optical":
+            return 0.5
+        return self.ack_interval_s + self.ack_delay_s + 1.0
+
+    def journal(self, name: str) -> Journal:
+        """The journal of one end (``modem`` or ``ship_modem``)."""
+        if not self.journal_dir:
+            return MemoryJournal()
+        return FileJournal(Path(self.journal_dir) / f"{name}.journal", self.fsync)
+
+
+@dataclass
+class Workload:
+    """The source and the AUV's storage admission (see :class:`OffloadConfig`)."""
+
+    cfg: OffloadConfig
+    seed: int
+    file_size: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def produced_by(self, t_s: float) -> int:
+        """Bytes the source has produced by ``t_s`` (its stream position)."""
+        c = self.cfg
+        if t_s < c.start_s:
+            return 0
+        if c.source == "file":
+            return self.file_size
+        if c.rate_bps == 0:
+            return c.total_bytes
+        return min(c.total_bytes, int((t_s - c.start_s) * c.rate_bps / 8.0))
+
+    def transfer_size(self) -> int:
+        return self.file_size if self.cfg.source == "file" else self.cfg.transfer_bytes
+
+    def advance(self, tx: ArqSender, t_s: float) -> None:
+        """Put what the source produced up to ``t_s`` into storage (transfers open, grow,
+        close); refuse and count what does not fit."""
+        target = self.produced_by(t_s)
+        pos, overflow = tx.source_pos, tx.overflow_bytes
+        span = max(self.transfer_size(), 1)
+        kind = KIND_FILE if self.cfg.source == "file" else KIND_SYNTHETIC
+        while pos < target:
+            tid = pos // span
+            end = min((tid + 1) * span, target)
+            if tid not in tx.transfers:
+                tx.open_transfer(tid, kind, self.cfg.frame_bytes, self.seed, t_s)
+            tr = tx.transfers[tid]
+            free = max(self.cfg.storage_limit_bytes - tx.storage_bytes(), 0)
+            chunk = end - pos
+            admit = min(chunk, free)  # a file fits: OffloadConfig checks it
+            overflow += chunk - admit
+            pos = end
+            tx.grow(tid, tr.size + admit, pos, overflow, t_s)
+            at_end = pos == (tid + 1) * span or pos == self._stream_end()
+            if at_end and not tr.closed:
+                tx.close(tid, t_s)
+
+    def _stream_end(self) -> int:
+        return self.file_size if self.cfg.source == "file" else self.cfg.total_bytes
+
+
+class OffloadSender:
+    """AUV side of the offload, called by the modem service (see the module docstring)."""
+
+    def __init__(self, cfg: OffloadConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.seed = seed
+        read_file = None
+        file_size = 0
+        if cfg.source == "file":
+            path = Path(cfg.file_path)
+            file_size = path.stat().st_size
+            fh = open(path, "rb")  # noqa: SIM115 - held for the process's life
+
+            def read_file(_tid: int, offset: int, n: int) -> bytes:
+                fh.seek(offset)
+                return fh.read(n)
+
+        self.workload = Workload(cfg, seed, file_size)
+        self.tx = ArqSender(
+            cfg.journal("modem"), cfg.retransmission_timeout_s, cfg.window_frames, read_file
+        )
+        self.frame_bits = 8 * (cfg.frame_bytes + cfg.frame_header_bytes)
+        self.credit_bits = 0.0
+        self.acks: list[tuple[float, FrameAck]] = []
+        self.t_manifest = -math.inf
+        self.announced: dict[int, int] = {}  # transfer id -> closed flag last announced
+        self.counts = {"frames_lost_channel": 0, "frames_through": 0, "acks_received": 0}
+        self.line_rate_bps = 0.0
+        self.frame_error_prob = 1.0
+
+    def on_ack(self, msg: FrameAck, t_s: float) -> None:
+        """An ack came off the bus: it takes effect when the return channel delivers it."""
+        self.counts["acks_received"] += 1
+        delay = self.cfg.ack_delay_s if self.cfg.return_channel == "acoustic" else 0.0
+        self.acks.append((msg.t_s + delay, msg))
+
+    def _apply_acks(self, t_s: float, link_up: bool) -> None:
+        due = [(t, a) for t, a in self.acks if t <= t_s + 1e-9]
+        self.acks = [(t, a) for t, a in self.acks if t > t_s + 1e-9]
+        if self.cfg.return_channel == "optical" and not link_up:
+            return  # the optical return is down with the link: these acks are lost
+        for _t, ack in due:
+            self.tx.on_ack(ack_entries(ack))
+
+    def step(self, t_s: float, k: int, dt_s: float, root_gap: float) -> list[tuple[str, Message]]:
+        """One period: returns ``(topic, message)`` pairs to publish."""
+        self.workload.advance(self.tx, t_s)
+        choice = choose_line_rate(root_gap, self.frame_bits, self.cfg.line_rates_bps)
+        self.line_rate_bps, self.frame_error_prob = choice.line_rate_bps, choice.frame_error_prob
+        self._apply_acks(t_s, choice.line_rate_bps > 0)
+        out: list[tuple[str, Message]] = []
+        if choice.line_rate_bps <= 0:
+            self.credit_bits = 0.0
+        else:
+            out += self._manifests(t_s)
+            self.credit_bits += choice.line_rate_bps * dt_s
+            n_slots = int(self.credit_bits // self.frame_bits)
+            self.credit_bits -= n_slots * self.frame_bits
+            frames = self.tx.select(t_s, n_slots)
+            tick = k if k >= 0 else round(t_s / dt_s)  # realtime steps have no tick number
+            rng = np.random.default_rng([self.seed, tick, 0x0F])  # the channel's draws
+            lost = rng.random(len(frames)) < choice.frame_error_prob
+            self.counts["frames_lost_channel"] += int(lost.sum())
+            through = [f for f, gone in zip(frames, lost, strict=True) if not gone]
+            self.counts["frames_through"] += len(through)
+            step = self.cfg.max_frames_per_message
+            for i in range(0, len(through), step):
+                out.append(("frames", frames_message(through[i : i + step], t_s, choice)))
+        self.tx.note_backlog()
+        self.tx.flush()
+        return out
+
+    def _manifests(self, t_s: float) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        repeat = t_s - self.t_manifest >= self.cfg.manifest_interval_s - 1e-9
+        for tr in self.tx.transfers.values():
+            if tr.verdict in (STATE_VERIFIED, STATE_FAILED):
+                continue
+            if repeat or self.announced.get(tr.tid) != int(tr.closed):
+                self.announced[tr.tid] = int(tr.closed)
+                out.append(
+                    (
+                        "transfer",
+                        TransferInfo(
+                            seq=0,
+                            t_s=t_s,
+                            transfer_id=tr.tid,
+                            kind=tr.kind,
+                            closed=int(tr.closed),
+                            frame_bytes=tr.frame_bytes,
+                            size_bytes=tr.size,
+                            seed=tr.seed,
+                            t_open_s=tr.t_open_s,
+                            sha256=tr.sha256,
+                        ),
+                    )
+                )
+        if repeat:
+            self.t_manifest = t_s
+        return out
+
+    def status(self) -> dict[str, object]:
+        tx = self.tx
+        return {
+            "offered_bytes": tx.offered_bytes(),
+            "storage_bytes": tx.storage_bytes(),
+            "backlog_peak_bytes": tx.backlog_peak_bytes,
+            "storage_overflow_bytes": tx.overflow_bytes,
+            "transfers": len(tx.transfers),
+            "transfers_verified_acked": sum(
+                tr.verdict == STATE_VERIFIED for tr in tx.transfers.values()
+            ),
+            "line_rate_bps": self.line_rate_bps,
+            "frame_error_prob": self.frame_error_prob,
+            **tx.counts,
+            **self.counts,
+        }
+
+
+def frames_message(frames: list[FrameOut], t_s: float, choice: LineChoice) -> OpticalFrames:
+    """One ``modem/frames`` message from the frames that crossed the channel."""
+    n = len(frames)
+    rows = np.zeros((n, 4), np.uint32)
+    digest = np.zeros(n, np.uint64)
+    t_avail = np.zeros(n)
+    payload = []
+    for i, f in enumerate(frames):
+        flags = FRAME_FLAG_PAYLOAD if f.carry_payload else 0
+        rows[i] = (f.tid, f.idx, len(f.data), flags)
+        digest[i] = f.digest
+        t_avail[i] = f.t_avail_s
+        if f.carry_payload:
+            payload.append(f.data)
+    body = b"".join(payload)
+    return OpticalFrames(
+        seq=0,
+        t_s=t_s,
+        n_frames=n,
+        payload_bytes=len(body),
+        line_rate_bps=choice.line_rate_bps,
+        frames=rows,
+        digest=digest,
+        t_avail_s=t_avail,
+        payload=body,
+    )
+
+
+def ack_entries(ack: FrameAck) -> list[tuple[int, int, int, list[tuple[int, int]]]]:
+    """The ARQ's view of a FrameAck: ``(tid, next_index, state, ranges)`` per entry."""
+    out = []
+    j = 0
+    for tid, nxt, state, n_r in ack.entries.tolist():
+        rng = [(int(a), int(b)) for a, b in ack.ranges[j : j + n_r].tolist()]
+        j += n_r
+        out.append((int(tid), int(nxt), int(state), rng))
+    return out
+
+
+def ack_message(
+    entries: list[tuple[int, int, int, list[tuple[int, int]]]], t_s: float
+) -> FrameAck:
+    """A FrameAck from the receiver's :meth:`ArqReceiver.ack`."""
+    rows = np.array([(t, n, s, len(r)) for t, n, s, r in entries], np.uint32).reshape(-1, 4)
+    ranges = np.array([ab for *_x, r in entries for ab in r], np.uint32).reshape(-1, 2)
+    return FrameAck(
+        seq=0,
+        t_s=t_s,
+        n_entries=len(rows),
+        n_ranges=len(ranges),
+        entries=rows,
+        ranges=ranges,
+    )
