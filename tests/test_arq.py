@@ -52,7 +52,7 @@ class Link:
         self.tx = self._sender()
         self.rx = ArqReceiver(self.rj, self.sink, max_ranges=4)
         self.in_transit: list[tuple[int, FrameIn]] = []  # (due period, frame)
-        self.acks: list[tuple[int, list]] = []
+        self.acks: list[tuple[int, list, float]] = []
 
     def _sender(self) -> ArqSender:
         return ArqSender(self.sj, self.rto_s, self.window, lambda t, o, n: self.files[t][o : o + n])
@@ -74,8 +74,10 @@ class Link:
 
     def step(self, k: int, slots: int, loss: float, dup: float, reorder: float) -> None:
         t = float(k)
-        for _due, entries in [a for a in self.acks if a[0] <= k]:
-            self.tx.on_ack(entries)
+        for _due, entries, t_made in [a for a in self.acks if a[0] <= k]:
+            # frames still in transit when the ack was made are taken as lost (then
+            # retransmitted: the receiver must suppress the copies)
+            self.tx.on_ack(entries, t_made, loss_detect_s=0.5)
         self.acks = [a for a in self.acks if a[0] > k]
         for f in self.tx.select(t, slots):
             if self.rng.random() < loss:
@@ -94,7 +96,7 @@ class Link:
         for fin in now:
             self.rx.on_frame(fin, t)
         if self.rng.random() > loss:  # the ack itself may be lost, and arrives 1-2 periods on
-            self.acks.append((k + int(self.rng.integers(1, 3)), self.rx.ack()))
+            self.acks.append((k + int(self.rng.integers(1, 3)), self.rx.ack(), t))
         else:
             self.rx.journal.flush()
 
@@ -150,6 +152,17 @@ def test_arq_exactly_once_in_order(
             break
     _delivered_exactly_once(link)
     assert link.tx.storage_bytes() == 0
+
+
+def test_fast_retransmit_of_a_hole_named_by_an_ack() -> None:
+    tx = ArqSender(MemoryJournal(), rto_s=100.0, window_frames=16)
+    tx.open_transfer(0, KIND_SYNTHETIC, FRAME, 1, 0.0)
+    tx.grow(0, 4 * FRAME, 4 * FRAME, 0, 0.0)
+    assert [f.idx for f in tx.select(0.0, 4)] == [0, 1, 2, 3]
+    assert tx.select(1.0, 4) == []  # nothing due before the timeout
+    tx.on_ack([(0, 1, 0, [(2, 4)])], t_ack_s=1.0)  # frame 1 is a hole
+    assert [(f.idx, f.retransmission) for f in tx.select(2.0, 4)] == [(1, True)]
+    assert tx.counts["fast_retransmits"] == 1
 
 
 def test_synthetic_sha_matches_a_direct_hash() -> None:

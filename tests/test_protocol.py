@@ -54,6 +54,21 @@ def samples() -> dict[type[P.Message], P.Message]:
         P.LinkStatus: P.LinkStatus(seq=1, t_s=0.5, d_m=4.0, psi_rad=0.3, p_r_w=1e-7,
                                    bitrate_bps=5e8, bits_delivered=1e9, in_cone=1, link_up=1),
         P.DataChunk: P.DataChunk(seq=1, t_s=0.5, chunk_id=7, n_bytes=5, data=b"hello"),
+        P.OpticalFrames: P.OpticalFrames(
+            seq=4, t_s=20.5, n_frames=3, payload_bytes=7, line_rate_bps=2e8,
+            frames=np.array([[0, 5, 4, 1], [0, 6, 3, 1], [1, 0, 16384, 0]], np.uint32),
+            digest=np.array([1, 2**63 + 5, 77], np.uint64),
+            t_avail_s=np.array([20.0, 20.0, 20.45]), payload=b"abcdefg",
+        ),
+        P.FrameAck: P.FrameAck(
+            seq=2, t_s=21.0, n_entries=2, n_ranges=3,
+            entries=np.array([[0, 7, 0, 2], [1, 3, 1, 1]], np.uint32),
+            ranges=np.array([[9, 12], [14, 15], [5, 6]], np.uint32),
+        ),
+        P.TransferInfo: P.TransferInfo(
+            seq=1, t_s=20.0, transfer_id=3, kind=P.TRANSFER_FILE, closed=1, frame_bytes=16384,
+            size_bytes=50_000_000, seed=1, t_open_s=19.95, sha256=bytes(range(32)),
+        ),
     }
 
 
@@ -163,6 +178,12 @@ def test_out_of_range_values_are_rejected() -> None:
         (samples()[P.AcqBuffer].replace(gain=-1.0), "gain"),
         (samples()[P.LinkStatus].replace(bitrate_bps=-1.0), "non-negative"),
         (samples()[P.BeaconParams].replace(freq_hz=1e6), "freq_hz"),
+        (samples()[P.OpticalFrames].replace(payload_bytes=6, payload=b"abcdef"), "payload"),
+        (samples()[P.FrameAck].replace(n_ranges=2, ranges=np.array([[9, 12], [14, 15]],
+                                                                    np.uint32)), "add up"),
+        (samples()[P.FrameAck].replace(ranges=np.array([[9, 9], [14, 15], [5, 6]], np.uint32)),
+         "first < end"),
+        (samples()[P.TransferInfo].replace(kind=9), "kind"),
     ]
     for msg, text in cases:
         with pytest.raises(P.DecodeError, match=text):
@@ -174,7 +195,9 @@ def test_topic_table_is_consistent() -> None:
     assert len(set(ids)) == len(ids)
     keys = [t.suffix for t in P.TOPICS.values()]
     assert len(set(keys)) == len(keys)
-    assert {t.publisher for t in P.TOPICS.values()} - {"clock", "app"} == set(P.SERVICES)
+    from shared.names import SERVICES
+
+    assert {t.publisher for t in P.TOPICS.values()} - {"clock", "app"} == set(SERVICES)
     assert P.TOPICS["buffer"].key("hil", "auv1") == "hil/auv1/acq/buffer"
 
 

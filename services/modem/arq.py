@@ -283,6 +283,7 @@ class ArqSender:
             "sent_bytes": 0,
             "acks_applied": 0,
             "acked_bytes": 0,
+            "fast_retransmits": 0,
         }
         self.backlog_peak_bytes = 0
         self._replay()
@@ -370,9 +371,20 @@ class ArqSender:
         return sum(tr.size for tr in self.transfers.values())
 
     # -- acks ---------------------------------------------------------------------------------
-    def on_ack(self, entries: Iterable[tuple[int, int, int, list[tuple[int, int]]]]) -> int:
+    def on_ack(
+        self,
+        entries: Iterable[tuple[int, int, int, list[tuple[int, int]]]],
+        t_ack_s: float | None = None,
+        loss_detect_s: float = 0.1,
+    ) -> int:
         """Apply one acknowledgement: ``(tid, next_index, state, [(first, end), ...])`` per
-        transfer. Returns the number of frames newly acknowledged."""
+        transfer. Returns the number of frames newly acknowledged.
+
+        With ``t_ack_s`` (when the receiver made the ack), a frame that the ack covers (index
+        below the end of its last range) but does not hold, and that was sent at least
+        ``loss_detect_s`` before ``t_ack_s``, is taken as lost and becomes due for
+        retransmission at once, without waiting for its timeout (optical frames arrive within
+        milliseconds, so such a frame is not late: it is gone)."""
         new = 0
         self.counts["acks_applied"] += 1
         for tid, nxt, state, ranges in entries:
@@ -395,6 +407,13 @@ class ArqSender:
                 self.counts["acked_bytes"] += int(sum(tr.frame_len(int(i)) for i in idx))
                 tr.acked[a:b] = True
                 self.journal.append(R_ACKED, _ACKED.pack(tid, a, b))
+            if t_ack_s is not None:
+                covered = min(max([nxt, *(b for _a, b in ranges)]), n)
+                gone = ~tr.acked[:covered] & (tr.t_sent[:covered] <= t_ack_s - loss_detect_s)
+                k = int(gone.sum())
+                if k:
+                    tr.t_sent[:covered][gone] = -np.inf  # due now (select takes the oldest)
+                    self.counts["fast_retransmits"] += k
         return new
 
     # -- sending ------------------------------------------------------------------------------

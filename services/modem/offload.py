@@ -276,7 +276,7 @@ class OffloadSender:
         if self.cfg.return_channel == "optical" and not link_up:
             return  # the optical return is down with the link: these acks are lost
         for _t, ack in due:
-            self.tx.on_ack(ack_entries(ack))
+            self.tx.on_ack(ack_entries(ack), ack.t_s)
 
     def step(self, t_s: float, k: int, dt_s: float, root_gap: float) -> list[tuple[str, Message]]:
         """One period: returns ``(topic, message)`` pairs to publish."""
