@@ -42,6 +42,7 @@ from shared.protocol import (
     ClockTick,
     DecodeError,
     Done,
+    FrameAck,
     Message,
     Topic,
     alive_key,
@@ -311,6 +312,36 @@ def check_buffers(good: list[tuple[float, Message]], expect: Expect) -> list[Che
     return out
 
 
+def check_acks(good: list[tuple[float, Message]]) -> list[Check]:
+    """Offload acknowledgements (ship modem): a receiver's state only moves forward. Per
+    transfer, ``next_index`` never goes down and a verdict (verified, failed) is never taken
+    back: a modem that forgets what it acknowledged, e.g. after a restart, fails here."""
+    acks = [m for _, m in good if isinstance(m, FrameAck)]
+    if not acks:
+        return []
+    last: dict[int, tuple[int, int]] = {}
+    for m in acks:
+        for tid, nxt, state, _n in m.entries.tolist():
+            prev = last.get(tid)
+            if prev is not None and (nxt < prev[0] or (prev[1] != 0 and state != prev[1])):
+                return [
+                    Check(
+                        False,
+                        "modem/ack progress",
+                        f"seq {m.seq}: transfer {tid} went from next_index {prev[0]} state "
+                        f"{prev[1]} to {nxt} state {state}",
+                    )
+                ]
+            last[tid] = (nxt, state)
+    return [
+        Check(
+            True,
+            "modem/ack progress",
+            f"{len(acks)} acks, {len(last)} transfer(s): next_index and verdicts only advance",
+        )
+    ]
+
+
 def check_age(
     good: list[tuple[float, Message]], epoch: float | None, max_age_s: float, key: str
 ) -> Check:
@@ -401,6 +432,8 @@ def run_check(
         checks += got
         if topic.message is AcqBuffer:
             checks += check_buffers(good, expect)
+        if topic.message is FrameAck:
+            checks += check_acks(good)
         if clock == "realtime" and topic.rate_hz > 0 and good:
             checks.append(check_age(good, epoch, expect.max_age_s, topic.suffix))
     if clock == "lockstep":

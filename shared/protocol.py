@@ -822,8 +822,8 @@ TOPICS: dict[str, Topic] = {
         Topic(10, "link", "modem/link", LinkStatus, "modem", 20.0, truth=True),
         Topic(11, "data_tx", "modem/tx", DataChunk, "app", 0.0),
         Topic(12, "data_rx", "modem/rx", DataChunk, "modem", 0.0),
-        Topic(13, "frames", "modem/frames", OpticalFrames, "modem", 20.0, doc="optical data"),
-        Topic(14, "ack", "modem/ack", FrameAck, "ship_modem", 1.0, doc="return channel"),
+        Topic(13, "frames", "modem/frames", OpticalFrames, "modem", 0.0, doc="optical data"),
+        Topic(14, "ack", "modem/ack", FrameAck, "ship_modem", 0.0, doc="return channel"),
         Topic(15, "transfer", "modem/transfer", TransferInfo, "modem", 0.0, doc="manifests"),
     )
 }

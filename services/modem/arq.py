@@ -423,6 +423,16 @@ class ArqSender:
             for tr in self.transfers.values()
         )
 
+    def sendable(self, t_s: float) -> int:
+        """How many frames :meth:`select` would send now given unlimited slots."""
+        due = fresh = 0
+        for tr in self.transfers.values():
+            unacked = ~tr.acked
+            never = np.isnan(tr.t_sent)
+            due += int(np.count_nonzero(unacked & ~never & (tr.t_sent <= t_s - self.rto_s)))
+            fresh += int(np.count_nonzero(unacked & never))
+        return due + min(fresh, max(self.window_frames - self.in_flight(), 0))
+
     def select(self, t_s: float, n_slots: int, carry_payload: bool = True) -> list[FrameOut]:
         """Frames for ``n_slots`` slots of this period: timed-out retransmissions first (oldest
         send first), then new frames in order while the window allows."""

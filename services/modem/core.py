@@ -813,9 +813,14 @@ class LineChoice:
 
 
 def choose_line_rate(
-    root_gap: float, frame_bits: int, ladder_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS
+    root_gap: float,
+    frame_bits: int,
+    ladder_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS,
+    demand_bps: float | None = None,
 ) -> LineChoice:
-    """Rung of the rate ladder with the largest expected frame goodput ``B (1 - FER(B))``.
+    """Rung of the rate ladder with the largest expected frame goodput ``B (1 - FER(B))``;
+    with ``demand_bps``, the slowest rung (so the fewest frame errors) whose expected goodput
+    still covers the demand, if one does.
 
     Parameters
     ----------
@@ -825,6 +830,8 @@ def choose_line_rate(
         Frame length on the line, bits.
     ladder_bps : tuple of float
         Available line rates, bit/s.
+    demand_bps : float, optional
+        What the sender has to send, bit/s (its queue over one period).
 
     Returns
     -------
@@ -837,6 +844,10 @@ def choose_line_rate(
     fer = frame_error_prob(ber, frame_bits)
     good = rates * (1.0 - fer)
     i = int(np.argmax(good))
+    if demand_bps is not None:
+        enough = np.flatnonzero(good >= demand_bps)
+        if enough.size:
+            i = int(enough[np.argmin(rates[enough])])
     if 1.0 - fer[i] < 1e-6:
         return LineChoice(0.0, 0.5, 1.0)
     return LineChoice(float(rates[i]), float(ber[i]), float(fer[i]))

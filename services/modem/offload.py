@@ -11,8 +11,9 @@ period when the scenario's ``offload`` section is enabled:
    acoustic return delays each by ``ack_delay_s``; the optical return only works while the
    optical link is up);
 3. the **packet channel** (``services.modem.core``): the modem picks the line rate of its
-   ladder with the best expected frame goodput from the received power, so the frame loss
-   follows the same link budget as the capacity; the period's frame slots are
+   ladder from the received power: the slowest rung whose expected frame goodput carries its
+   queue in this period, or, when none does, the rung with the best goodput. The frame loss
+   thus follows the same link budget as the capacity; the period's frame slots are
    ``line rate x dt / frame bits`` (fractions carried over);
 4. the **ARQ sender** fills the slots (timed-out retransmissions first, then new frames), and
    each frame is lost with the frame error probability at that rate (seeded per tick, so a
@@ -281,9 +282,15 @@ class OffloadSender:
     def step(self, t_s: float, k: int, dt_s: float, root_gap: float) -> list[tuple[str, Message]]:
         """One period: returns ``(topic, message)`` pairs to publish."""
         self.workload.advance(self.tx, t_s)
-        choice = choose_line_rate(root_gap, self.frame_bits, self.cfg.line_rates_bps)
+        alive = choose_line_rate(root_gap, self.frame_bits, self.cfg.line_rates_bps)
+        self._apply_acks(t_s, alive.line_rate_bps > 0)
+        # Light load: the slowest rate that still carries the queue in this period (fewer
+        # frame errors, so fewer holes that hold up in-order delivery for an ack round trip).
+        demand = self.tx.sendable(t_s) * self.frame_bits / dt_s
+        choice = choose_line_rate(
+            root_gap, self.frame_bits, self.cfg.line_rates_bps, demand_bps=demand
+        )
         self.line_rate_bps, self.frame_error_prob = choice.line_rate_bps, choice.frame_error_prob
-        self._apply_acks(t_s, choice.line_rate_bps > 0)
         out: list[tuple[str, Message]] = []
         if choice.line_rate_bps <= 0:
             self.credit_bits = 0.0
