@@ -38,3 +38,6 @@ services:
   modem:
     <<: *service
     command: ["services.modem"]
+  ship_modem:
+    <<: *service
+    command: ["services.ship_modem"]

@@ -23,6 +23,7 @@ from hil.run import execute, metrics_document
 from hil.scenario import Scenario, load_scenario
 from services.modem.core import solve_cone
 from shared.faults import parse_spec
+from shared.names import SERVICES
 from shared.protocol import ControlMode
 from tests.conftest import scenario
 
@@ -170,7 +171,7 @@ def test_hil_fault_changes_a_running_emulation(tmp_path: Path, no_orphans: None)
 
     rec = run_scenario(sc, RunOptions(out_dir=out, progress=False, on_ready=on_ready))
     doc, _ = metrics_document(sc, rec)
-    assert len(replies["set"]) == 6  # every service answered ...
+    assert len(replies["set"]) == len(SERVICES)  # every service answered ...
     assert [r["service"] for r in replies["set"] if r.get("applied")] == ["localizer"]  # one did
     listing = {r["service"]: r for r in replies["list"]}
     assert listing["localizer"]["topics"]["fix"]["rules"][0]["drop_p"] == 1.0

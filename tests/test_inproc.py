@@ -42,6 +42,7 @@ def test_lockstep_order_is_topological() -> None:
         "plant",
         "acquisition",
         "modem",
+        "ship_modem",
         "localizer",
         "controller",
     ]

@@ -10,6 +10,7 @@ import pytest
 
 from hil.scenario import BUILTIN, Scenario, load_scenario
 from shared.config import ConfigError, from_mapping, to_mapping
+from shared.names import SERVICES
 
 
 @pytest.mark.parametrize("name", BUILTIN)
@@ -106,7 +107,7 @@ def test_compose_file_names_existing_services() -> None:
         module = svc["command"][0]
         assert module == f"services.{name}"
         assert (root / "services" / name / "__main__.py").exists()
-    assert len(services) == 6
+    assert len(services) == len(SERVICES)
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("docker-compose is not installed (CI installs Debian's docker-compose)")

@@ -1,0 +1,61 @@
+"""Optical data offload end to end: real modem processes, a file that really crosses, and a
+kill/restart of each modem end in the middle of the transfer (lockstep, a few seconds)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.run import execute
+from services.modem.offload import OffloadConfig
+from shared.faults import parse_spec
+from tests.conftest import scenario
+
+pytestmark = pytest.mark.multiproc
+
+
+def test_file_offload_survives_both_modems_restarting(tmp_path: Path, no_orphans: None) -> None:
+    data = np.random.default_rng(14).bytes(1_500_000 + 123)  # made here, never committed
+    src = tmp_path / "survey.bin"
+    src.write_bytes(data)
+    sc = scenario(
+        "nominal",
+        duration_s=12.0,
+        offload=OffloadConfig(
+            enabled=True,
+            source="file",
+            file_path=str(src),
+            start_s=5.0,  # in the cone from about 4.6 s
+            frame_bytes=8192,
+            line_rates_bps=(2e6, 5e6),  # slow enough that both kills land mid-transfer
+            ack_interval_s=0.5,
+            ack_delay_s=0.25,
+        ),
+        faults=parse_spec(
+            {
+                "topics": {"frames": {"blackouts": [[5.5, 6.0]]}},
+                "services": {
+                    "modem": {"kill_at_s": [6.5], "restart_delay_s": 0.5},
+                    "ship_modem": {"kill_at_s": [7.5], "restart_delay_s": 0.5},
+                },
+            }
+        ),
+    )
+    out = tmp_path / "run"
+    doc = execute(sc, out, progress=False)
+    d = doc["data"]
+    assert doc["restarts_by_service"] == {"modem": 1, "ship_modem": 1}
+    assert d["offered_bytes"] == len(data)
+    assert d["delivered_bytes"] == len(data), d
+    assert d["lost_bytes"] == 0 and d["duplicates_delivered"] == 0
+    assert d["transfers_verified"] == 1 and d["transfers_failed"] == 0
+    assert 5.0 + d["window_s"] > 8.0  # still under way when the ship's modem came back
+    assert d["retransmitted_bytes"] > 0  # the blackout and the kills cost retransmissions
+    assert d["goodput_bps"] is not None and 0 < d["goodput_bps"] <= d["capacity_bps"]
+    got = (out / "offload" / "received" / "transfer_0.bin").read_bytes()
+    assert hashlib.sha256(got).digest() == hashlib.sha256(data).digest()
+    assert json.loads((out / "metrics.json").read_text())["data"] == d
