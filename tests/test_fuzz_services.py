@@ -184,6 +184,8 @@ def random_message(cls: type[Message], seed: int) -> Message:
             kw[name] = float(rng.uniform(0, 3) * scale)
         elif code == "B":
             kw[name] = int(rng.integers(0, 2))
+        elif code.endswith("s"):  # fixed-size bytes (a digest)
+            kw[name] = rng.bytes(int(code[:-1]))
         else:
             kw[name] = int(rng.integers(0, 10**6))
     if cls is AcqBuffer:

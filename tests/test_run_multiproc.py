@@ -55,7 +55,8 @@ def test_hil_run_nominal_pd_reaches_cone_and_stays(tmp_path: Path, no_orphans: N
     names = [s["name"] for s in m["services"]]
     assert names == list(SERVICES)
     for s in m["services"]:
-        assert s["pid"] > 0 and s["published"] > 0 and s["received"] > 0, s
+        idle = s["name"] == "ship_modem"  # nothing to receive or ack without an offload
+        assert s["pid"] > 0 and (idle or (s["published"] > 0 and s["received"] > 0)), s
         assert s["rejected"] == 0, s
     for f in ("series.csv", "figure.png", "scenario.json"):
         assert (out / f).stat().st_size > 0
@@ -99,7 +100,8 @@ def test_realtime_run_is_sane(tmp_path: Path, no_orphans: None) -> None:
     series = read_series_csv(out / "series.csv")
     assert 150 <= len(series.t) <= 210  # about 20 AUV states per second
     for s in doc["services"]:
-        assert s["published"] > 0 and s["rejected"] == 0, s
+        idle = s["name"] == "ship_modem"  # nothing to ack without an offload
+        assert (idle or s["published"] > 0) and s["rejected"] == 0, s
 
 
 def _wait_for(pred: Any, timeout: float) -> bool:
@@ -175,7 +177,7 @@ def test_subscribers_reject_malformed_messages_and_go_on(tmp_path: Path,
         time.sleep(1.0)
         try:
             for name in ("ship_truth", "auv_truth", "beacon", "nav", "buffer", "fix", "thrust",
-                         "telemetry"):
+                         "telemetry", "frames", "transfer", "ack"):
                 key = TOPICS[name].key("hil", "auv1")
                 for p in payloads:
                     session.put(key, p)
