@@ -12,12 +12,13 @@ import pytest
 from hil.check import check_acks
 from hil.inproc import run_inproc
 from hil.scenario import load_scenario, service_config
-from services.modem.arq import KIND_SYNTHETIC
+from services.modem.arq import KIND_SYNTHETIC, FrameOut
 from services.modem.offload import (
     OffloadConfig,
     OffloadSender,
     ack_entries,
     ack_message,
+    batches,
 )
 from shared.config import ConfigError, from_mapping
 from shared.protocol import FrameAck, decode
@@ -97,3 +98,14 @@ def test_inproc_offload_delivers_and_verifies_every_transfer() -> None:
     again = run_inproc(sc)
     assert again.statuses["modem"]["offload"] == tx
     assert np.isfinite(tx["line_rate_bps"])
+
+
+def test_frames_are_batched_by_count_and_payload() -> None:
+    def frame(i: int, n: int, carry: bool) -> FrameOut:
+        return FrameOut(0, i, bytes(n), 0, 0.0, False, carry)
+
+    small = [frame(i, 100, False) for i in range(10)]
+    assert [len(b) for b in batches(small, 4)] == [4, 4, 2]
+    big = [frame(i, 400_000, True) for i in range(5)]  # 1 MiB holds two of them
+    assert [len(b) for b in batches(big, 256)] == [2, 2, 1]
+    assert batches([], 4) == []

@@ -19,9 +19,10 @@ period when the scenario's ``offload`` section is enabled:
    each frame is lost with the frame error probability at that rate (seeded per tick, so a
    restart does not change the channel's draws);
 5. the frames that got through are put on ``modem/frames`` in messages of at most
-   ``max_frames_per_message`` frames. For synthetic sources only descriptors and digests cross
-   the bus (the receiver rebuilds the bytes from the transfer's seed), so a 50 MB offload does
-   not mean 50 MB of messages; a file's bytes really cross, and verify.
+   ``max_frames_per_message`` frames and 1 MiB of payload. For synthetic sources only
+   descriptors and digests cross the bus (the receiver rebuilds the bytes from the transfer's
+   seed), so a 50 MB offload does not mean 50 MB of messages; a file's bytes really cross, and
+   verify.
 
 Everything is deterministic in lockstep given the scenario seed.
 """
@@ -306,9 +307,8 @@ class OffloadSender:
             self.counts["frames_lost_channel"] += int(lost.sum())
             through = [f for f, gone in zip(frames, lost, strict=True) if not gone]
             self.counts["frames_through"] += len(through)
-            step = self.cfg.max_frames_per_message
-            for i in range(0, len(through), step):
-                out.append(("frames", frames_message(through[i : i + step], t_s, choice)))
+            for batch in batches(through, self.cfg.max_frames_per_message):
+                out.append(("frames", frames_message(batch, t_s, choice)))
         self.tx.note_backlog()
         self.tx.flush()
         return out
@@ -358,6 +358,29 @@ class OffloadSender:
             **tx.counts,
             **self.counts,
         }
+
+
+#: Most payload bytes in one ``modem/frames`` message (file sources): no huge Zenoh messages.
+MAX_MESSAGE_PAYLOAD_BYTES = 1 << 20
+
+
+def batches(frames: list[FrameOut], max_frames: int) -> list[list[FrameOut]]:
+    """Split one period's frames into messages of at most ``max_frames`` frames and
+    :data:`MAX_MESSAGE_PAYLOAD_BYTES` of carried payload (a frame larger than that goes
+    alone)."""
+    out: list[list[FrameOut]] = []
+    cur: list[FrameOut] = []
+    size = 0
+    for f in frames:
+        n = len(f.data) if f.carry_payload else 0
+        if cur and (len(cur) >= max_frames or size + n > MAX_MESSAGE_PAYLOAD_BYTES):
+            out.append(cur)
+            cur, size = [], 0
+        cur.append(f)
+        size += n
+    if cur:
+        out.append(cur)
+    return out
 
 
 def frames_message(frames: list[FrameOut], t_s: float, choice: LineChoice) -> OpticalFrames:
