@@ -265,3 +265,31 @@ def test_restart_mid_transfer_file_journals(tmp_path: Path, crash: str) -> None:
     log = receiver_log(read_records(tmp_path / "rx"))
     idx = [d[1] for d in log["deliveries"]]  # type: ignore[attr-defined]
     assert idx == list(range(51))
+
+
+def test_acks_stay_small_over_many_transfers() -> None:
+    rx = ArqReceiver(MemoryJournal(), MemorySink())
+    for tid in range(40):
+        rx.on_manifest(tid, KIND_SYNTHETIC, True, FRAME, 10, 3, 0.0, bytes(32), 0.0)
+        data = synthetic_frame(3, tid, 0, 10)
+        from services.modem.arq import frame_digest
+
+        rx.on_frame(FrameIn(tid, 0, 10, frame_digest(data), 0.0, None), 0.0)
+    assert all(tr.state != STATE_VERIFIED for tr in rx.transfers.values())  # sha was zeros
+    sizes = [len(rx.ack()) for _ in range(12)]
+    assert sizes[0] == 40 and sizes[-1] == 0  # verdicts repeated, then dropped
+    rx.on_manifest(99, KIND_SYNTHETIC, False, FRAME, 0, 3, 0.0, bytes(32), 0.0)
+    assert [e[0] for e in rx.ack()] == [99]  # an open transfer is always named
+
+
+def test_finished_transfers_leave_the_senders_work() -> None:
+    tx = ArqSender(MemoryJournal(), 1.0, 16)
+    for tid in range(3):
+        tx.open_transfer(tid, KIND_SYNTHETIC, FRAME, 1, 0.0)
+        tx.grow(tid, 2 * FRAME, 2 * FRAME, 0, 0.0)
+        tx.close(tid, 0.0)
+    tx.select(0.0, 6)
+    tx.on_ack([(0, 2, 1, []), (1, 2, 1, [])])
+    assert [tr.tid for tr in tx.active()] == [2] and not tx.done()
+    tx.on_ack([(2, 2, 1, [])])
+    assert tx.done() and tx.storage_bytes() == 0 and tx.sendable(5.0) == 0

@@ -119,7 +119,7 @@ def test_sigint_to_launcher_stops_everything(tmp_path: Path, no_orphans: None) -
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        assert _wait_for(lambda: len(service_pids()) == 6, 30), "services did not start"
+        assert _wait_for(lambda: len(service_pids()) == len(SERVICES), 30), "not started"
         assert _wait_for(lambda: (tmp_path / "int" / "logs").exists(), 5)
         time.sleep(1.5)  # mid-run
         proc.send_signal(signal.SIGINT)

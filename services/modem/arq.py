@@ -204,6 +204,11 @@ class TxTransfer:
     verdict: int = STATE_OPEN
     hasher: Any = field(default_factory=hashlib.sha256)
     hashed_frames: int = 0
+    complete: bool = False  # closed and every frame acknowledged: nothing left to do
+
+    def check_complete(self) -> bool:
+        self.complete = self.closed and bool(self.acked.all())
+        return self.complete
 
     def n_frames(self) -> int:
         """Frames that exist so far (complete ones; the last partial one once closed)."""
@@ -290,6 +295,7 @@ class ArqSender:
 
     # -- journal replay -----------------------------------------------------------------------
     def _replay(self) -> None:
+        last_t: dict[int, float] = {}
         for rtype, body in self.journal.records():
             if rtype == R_OPEN:
                 tid, kind, fb, seed, t = _OPEN.unpack(body)
@@ -298,17 +304,21 @@ class ArqSender:
                 tid, size, pos, overflow, t = _GROW.unpack(body)
                 self._apply_grow(self.transfers[tid], size, t)
                 self.source_pos, self.overflow_bytes = pos, overflow
+                last_t[tid] = t
             elif rtype == R_CLOSE:
                 tid, size, sha = _CLOSE.unpack(body)
                 tr = self.transfers[tid]
                 tr.size, tr.closed, tr.sha256 = size, True, sha
+                n0 = tr.acked.size
                 tr._grow_arrays()
+                tr.t_avail[n0:] = last_t.get(tid, tr.t_open_s)
             elif rtype == R_ACKED:
                 tid, a, b = _ACKED.unpack(body)
                 tr = self.transfers[tid]
                 tr.acked[a:b] = True
         for tr in self.transfers.values():
             self._hash_ready(tr)
+            tr.check_complete()
 
     # -- workload -----------------------------------------------------------------------------
     def open_transfer(self, tid: int, kind: int, frame_bytes: int, seed: int, t_s: float) -> None:
@@ -363,9 +373,14 @@ class ArqSender:
             raise RuntimeError("file transfer without a read_file callback")
         return self.read_file(tr.tid, idx * tr.frame_bytes, n)
 
+    def active(self) -> list[TxTransfer]:
+        """Transfers with something left to send or to be acknowledged (a long mission makes
+        many transfers: the finished ones cost nothing per period)."""
+        return [tr for tr in self.transfers.values() if not tr.complete]
+
     def storage_bytes(self) -> int:
         """Bytes held in the AUV's storage: offered, not yet acknowledged."""
-        return sum(tr.unacked_bytes() for tr in self.transfers.values())
+        return sum(tr.unacked_bytes() for tr in self.active())
 
     def offered_bytes(self) -> int:
         return sum(tr.size for tr in self.transfers.values())
@@ -414,19 +429,19 @@ class ArqSender:
                 if k:
                     tr.t_sent[:covered][gone] = -np.inf  # due now (select takes the oldest)
                     self.counts["fast_retransmits"] += k
+            tr.check_complete()
         return new
 
     # -- sending ------------------------------------------------------------------------------
     def in_flight(self) -> int:
         return sum(
-            int(np.count_nonzero(~tr.acked & ~np.isnan(tr.t_sent)))
-            for tr in self.transfers.values()
+            int(np.count_nonzero(~tr.acked & ~np.isnan(tr.t_sent))) for tr in self.active()
         )
 
     def sendable(self, t_s: float) -> int:
         """How many frames :meth:`select` would send now given unlimited slots."""
         due = fresh = 0
-        for tr in self.transfers.values():
+        for tr in self.active():
             unacked = ~tr.acked
             never = np.isnan(tr.t_sent)
             due += int(np.count_nonzero(unacked & ~never & (tr.t_sent <= t_s - self.rto_s)))
@@ -440,7 +455,8 @@ class ArqSender:
         if n_slots <= 0:
             return []
         due: list[tuple[float, int, int]] = []
-        for tr in self.transfers.values():
+        active = self.active()
+        for tr in active:
             sent = ~np.isnan(tr.t_sent)
             late = np.flatnonzero(~tr.acked & sent & (tr.t_sent <= t_s - self.rto_s))
             due.extend((float(tr.t_sent[i]), tr.tid, int(i)) for i in late[: n_slots])
@@ -449,7 +465,7 @@ class ArqSender:
             picks.append((tid, i, True))
         room = max(self.window_frames - self.in_flight(), 0)
         left = min(n_slots - len(picks), room)
-        for tr in self.transfers.values():
+        for tr in active:
             if left <= 0:
                 break
             fresh = np.flatnonzero(np.isnan(tr.t_sent) & ~tr.acked)[:left]
@@ -483,7 +499,7 @@ class ArqSender:
 
     def done(self) -> bool:
         """Every transfer closed and every frame acknowledged."""
-        return all(tr.closed and bool(tr.acked.all()) for tr in self.transfers.values())
+        return not self.active()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,6 +583,7 @@ class RxTransfer:
     delivered_bytes: int = 0
     state: int = STATE_OPEN
     known: bool = False
+    verdict_acks: int = 0  # acks that have carried its verdict (it is dropped after a few)
 
 
 @dataclass(frozen=True)
@@ -593,6 +610,12 @@ class ArqReceiver:
     max_ranges : int
         Most ``[first, end)`` ranges one acknowledgement carries (the return channel is slow).
     """
+
+    #: A verdict is repeated in this many acks, then the transfer leaves the ack (the sender
+    #: also knows it is done once every frame is acknowledged).
+    VERDICT_REPEATS = 10
+    #: Most transfers named in one ack (the oldest open ones first).
+    MAX_ENTRIES = 64
 
     def __init__(self, journal: Journal, sink: OutputSink, max_ranges: int = 64) -> None:
         self.journal = journal
@@ -739,10 +762,16 @@ class ArqReceiver:
         ``(tid, next_index, state, ranges held beyond next_index)``. Call this before sending
         an ack: a frame is acknowledged only once its record is durable."""
         self.journal.flush()
-        out = []
+        out: list[tuple[int, int, int, list[tuple[int, int]]]] = []
         budget = self.max_ranges
         for tid in sorted(self.transfers):
             tr = self.transfers[tid]
+            if tr.state != STATE_OPEN:
+                if tr.verdict_acks >= self.VERDICT_REPEATS:
+                    continue
+                tr.verdict_acks += 1
+            if len(out) >= self.MAX_ENTRIES:
+                break
             ranges: list[tuple[int, int]] = []
             if tr.held and budget > 0:
                 idx = np.array(sorted(tr.held), np.int64)
