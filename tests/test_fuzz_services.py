@@ -34,9 +34,9 @@ from hil.launcher import SERVICE_CLASSES
 from shared.bus import Bus, BusConfig, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import FaultSpec
+from shared.names import SERVICES
 from shared.protocol import (
     HEADER_SIZE,
-    SERVICES,
     TOPICS,
     AcqBuffer,
     ClockTick,
