@@ -23,15 +23,20 @@ Where the ship is (``--geometry``):
   ``ship/truth`` and ``auv/truth`` (as a tank's transducer rig would be driven by the
   simulation) and synthesises the phases of the true geometry, so the loop closes.
 
-Clock: in realtime (default) the first ``clock/tick`` from the harness marks t = 0 and the
-device then keeps its own time (``--free-run``: start at once on its own clock, for
-``hil check`` without a run). With ``--lockstep`` it answers each tick k with the buffer of
-[t_(k-1), t_k) and then a Done carrying its put count (truth geometry waits for the truth
-states of tick k first).
+Clock: in realtime (default) the harness's time beacons on ``clock/tick`` give t = 0 (the
+epoch rule of docs/protocol.md: each beacon that arrives with less delay than all before it
+moves t = 0) and the device keeps its own time in between (``--free-run``: start at once on
+its own clock, for ``hil check`` without a run). With ``--lockstep`` it answers each tick k
+with the buffer of [t_(k-1), t_k) and then a Done carrying its put count (truth geometry waits
+for the truth states of tick k first).
 
 Faults on purpose (for ``hil check``): ``--bad-shape`` (4 x 400 buffers), ``--rate HZ``
 (publish at another rate than 20 Hz), ``--skip-seq N`` (lose the buffer after every N: its
-sequence number and window are used up but it is never sent).
+sequence number and window are used up but it is never sent); and the faults of a first
+wiring-up that ``hil check acquisition`` diagnoses by meaning: ``--swap I,J`` (channels I and
+J exchanged), ``--invert N`` (channel N's polarity reversed), ``--time-offset S`` (buffers
+stamped S seconds ahead of the sound they hold), ``--gain-error F`` (samples F times what the
+``gain`` field declares).
 
     python examples/external_daq.py --connect tcp/127.0.0.1:7447 --geometry truth
 """
@@ -63,6 +68,13 @@ TOPIC_ID_BUFFER = 7
 SAMPLE_INT16, SAMPLE_FLOAT32 = 1, 2
 HYDROPHONES_M = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
 SOUND_SPEED_MPS = 1500.0
+SPREADING_KAPPA = 1.5  # geometric spreading factor of the signal model
+
+
+def thorp_db_per_km(f_khz: float) -> float:
+    """Thorp's absorption, dB/km, at ``f_khz`` kHz (the contract's signal model)."""
+    f2 = f_khz * f_khz
+    return 0.1 * f2 / (1 + f2) + 40 * f2 / (4100 + f2) + 2.75e-4 * f2 + 0.003
 
 
 def header(type_id: int, seq: int, t_s: float) -> bytes:
@@ -181,9 +193,12 @@ class Device:
         tick, _dt = CLOCK_TICK.unpack_from(payload, HEADER.size)
         if self.args.lockstep:
             self.ticks.put((tick, h[2]))
-        elif self.epoch is None:  # realtime: the harness's first time beacon is t = h.t_s
-            self.epoch = time.monotonic() - h[2]
-            print(f"external_daq: run clock started (t = {h[2]:.3f} s)", file=sys.stderr)
+        else:  # realtime epoch rule (docs/protocol.md): the least-delayed time beacon wins
+            est = time.monotonic() - h[2]
+            if self.epoch is None:
+                print(f"external_daq: run clock started (t = {h[2]:.3f} s)", file=sys.stderr)
+            if self.epoch is None or (not self.args.free_run and est < self.epoch):
+                self.epoch = est
 
     def _on_ship(self, sample: zenoh.Sample) -> None:
         self.geom.on_ship(sample.payload.to_bytes())
@@ -216,13 +231,28 @@ class Device:
         dy = ey[None, :] - HYDROPHONES_M[:, 1:2]
         dz = -(depth + HYDROPHONES_M[:, 2:3])
         d = np.sqrt(dx * dx + dy * dy + dz * dz)  # (4, n)
-        amp = a.amplitude / d**1.5  # spherical-ish spreading; absorption is tiny at 100 Hz
-        x = amp * np.sin(2 * math.pi * a.freq * (t[None, :] - d / SOUND_SPEED_MPS))
+        # The contract's signal model (docs/protocol.md): amplitude A0 (d / 1 m)^(-kappa / 2)
+        # 10^(-alpha d / 20), kappa = 1.5, Thorp's alpha (about 0.004 dB/km at 100 Hz).
+        alpha_db_per_m = thorp_db_per_km(a.freq / 1000) / 1000
+        amp = a.amplitude * d ** (-SPREADING_KAPPA / 2) * 10 ** (-alpha_db_per_m * d / 20)
+        x = amp * np.sin(2 * math.pi * a.freq * (t[None, :] - d / SOUND_SPEED_MPS) + a.phase0)
         sigma = amp.mean(axis=1, keepdims=True) / math.sqrt(2 * 10 ** (a.snr_db / 10))
         return x + sigma * self.rng.standard_normal(x.shape)
 
+    def faulty(self, x: np.ndarray) -> np.ndarray:
+        """The wiring and gain faults asked for on the command line (a new array)."""
+        a = self.args
+        out = x.copy()
+        if a.swap:
+            i, j = a.swap
+            out[[i - 1, j - 1]] = out[[j - 1, i - 1]]
+        for c in a.invert:
+            out[c - 1] = -out[c - 1]
+        return out * a.gain_error
+
     def publish(self, t0_s: float) -> bool:
-        x = self.synthesize(t0_s)
+        # FAULT --time-offset: the window labelled t0 holds the sound of t0 - offset.
+        x = self.synthesize(t0_s - self.args.time_offset)
         if x is None:
             self.counts["skipped"] += 1
             return False
@@ -230,6 +260,7 @@ class Device:
         if self.args.skip_seq and self.seq % (self.args.skip_seq + 1) == 0:
             self.counts["lost"] += 1  # FAULT: this block is lost; its number and window are gone
             return False
+        x = self.faulty(x)
         t_end = t0_s + self.n / self.args.fs
         if self.args.int16:
             gain = 32767.0
@@ -308,6 +339,16 @@ class Device:
         self.done_pub.undeclare()
 
 
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        i, j = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected two channels, e.g. 1,2") from None
+    if not (1 <= i <= 4 and 1 <= j <= 4 and i != j):
+        raise argparse.ArgumentTypeError(f"{text!r}: two different channels in 1..4")
+    return i, j
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description="Reference acquisition device: publishes 4-channel hydrophone buffers "
@@ -338,7 +379,35 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rate", type=float, default=20.0, help="FAULT: buffers per second")
     p.add_argument("--bad-shape", action="store_true", help="FAULT: 4 x 400 buffers")
     p.add_argument("--skip-seq", type=int, default=0, help="FAULT: lose one buffer after every N")
+    p.add_argument(
+        "--swap", type=_pair, metavar="I,J", help="FAULT: channels I and J swapped (e.g. 1,2)"
+    )
+    p.add_argument(
+        "--invert",
+        type=int,
+        action="append",
+        default=[],
+        metavar="N",
+        help="FAULT: channel N inverted (polarity; repeatable)",
+    )
+    p.add_argument(
+        "--time-offset",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="FAULT: time stamps S seconds ahead of the sound they carry",
+    )
+    p.add_argument(
+        "--gain-error",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="FAULT: samples F times what the gain field declares",
+    )
+    p.add_argument("--phase0", type=float, default=0.0, help="beacon initial phase, rad")
     args = p.parse_args(argv)
+    if any(not 1 <= c <= 4 for c in args.invert):
+        p.error("--invert takes a channel number 1..4")
     if not args.connect and not args.listen:
         args.connect = ["tcp/127.0.0.1:7447"]
     if args.rate <= 0 or args.fs <= 0 or args.samples < 1:
