@@ -15,8 +15,9 @@ for acquisition buffers also ``shape`` (channels x samples), ``sample rate`` and
 (``t_s = t0 + n / fs`` and each window starts where the previous ended); and for the service:
 ``alive`` (liveliness token), ``status`` (optional JSON status answer), ``clock`` (realtime:
 buffers arrive no later than the localizer accepts, measured against the run's time beacons)
-and ``done`` (lockstep: a Done for every tick). One PASS/FAIL/SKIP line per check with the
-reason; the exit status is 1 when any check fails.
+and ``done`` (lockstep: a Done for every tick). Then the checks of meaning
+(``hil/meaning.py``): the outputs against the run's truth and the emulated twin. One
+PASS/FAIL/SKIP line per check with the reason; the exit status is 1 when any check fails.
 """
 
 from __future__ import annotations
@@ -95,7 +96,11 @@ class Listener:
         self.ticks: list[tuple[float, bytes]] = []
         self.dones: list[tuple[float, bytes]] = []
         self.alive_seen = False
-        self._subs: list[Any] = []
+        # Everything of the run (truth included), for the checks of meaning (hil/meaning.py).
+        self.everything: list[tuple[str, bytes]] = []
+        self._subs: list[Any] = [
+            session.declare_subscriber(f"{target.base}/**", self._keep_all(len(target.base) + 1))
+        ]
         for t in topics:
             self._subs.append(
                 session.declare_subscriber(t.key(target.prefix, target.vehicle), self._sink(t.name))
@@ -114,6 +119,12 @@ class Listener:
         self._alive_sub = session.liveliness().declare_subscriber(
             alive_key(target.prefix, target.vehicle, name), self._on_alive, history=True
         )
+
+    def _keep_all(self, cut: int) -> Any:
+        def cb(sample: zenoh.Sample) -> None:
+            self.everything.append((str(sample.key_expr)[cut:], sample.payload.to_bytes()))
+
+        return cb
 
     def _sink(self, topic: str) -> Any:
         return self._append(self.msgs[topic])
@@ -370,8 +381,10 @@ def run_check(
     listen_s: float,
     tolerance: float = 0.1,
     expect: Expect | None = None,
+    meaning: bool = True,
 ) -> list[Check]:
-    """Listen ``listen_s`` seconds and return every check (see the module docstring)."""
+    """Listen ``listen_s`` seconds and return every check (see the module docstring); with
+    ``meaning``, also the checks of meaning against the run's truth (``hil/meaning.py``)."""
     cls = service_class(name)
     topics = [TOPICS[t] for t in cls.OUTPUTS]
     expect = expect or Expect()
@@ -405,6 +418,12 @@ def run_check(
             checks.append(check_age(good, epoch, expect.max_age_s, topic.suffix))
     if clock == "lockstep":
         checks.append(check_dones(lis.dones, name))
+    if meaning:
+        from hil.check_offline import scenario_of_run_dir
+        from hil.meaning import meaning_checks, observe
+
+        scenario = scenario_of_run_dir(target.run_dir)
+        checks += meaning_checks(name, observe(lis.everything, scenario))
     return checks
 
 

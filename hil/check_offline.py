@@ -8,6 +8,8 @@ configs the twins and the signal model need come from the scenario the recording
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 from hil.check import Check, Expect, check_buffers, check_dones, check_topic, service_class
@@ -15,6 +17,7 @@ from hil.meaning import Observed, meaning_checks, observe
 from hil.record import Recording, load_json_meta, read_mcap
 from hil.scenario import Scenario
 from shared.config import ConfigError, from_mapping
+from shared.names import SERVICES
 from shared.protocol import TOPICS, AcqBuffer
 
 _DONE = "clock/done/"
@@ -33,12 +36,38 @@ def scenario_of_recording(rec: Recording, where: str) -> tuple[Scenario, str]:
         return Scenario(), f"recorded scenario unreadable ({exc}): default configs"
 
 
+def scenario_of_run_dir(run_dir: Path | None) -> Scenario:
+    """The run's configs from ``OUT/config/*.json`` (what the launcher wrote), else defaults."""
+    base = Scenario()
+    if run_dir is None:
+        return base
+    changes: dict[str, object] = {}
+    for name in SERVICES:
+        path = run_dir / "config" / f"{name}.json"
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            cls = type(getattr(base, name))
+            changes[name] = from_mapping(cls, data.get("service") or {}, str(path), "service")
+            rt = data.get("runtime") or {}
+            changes["seed"] = int(rt.get("seed", base.seed))
+            changes["dt_s"] = float(rt.get("dt_s", base.dt_s))
+            changes["clock"] = str(rt.get("clock", base.clock))
+        except (OSError, ValueError, ConfigError, TypeError):
+            continue
+    try:
+        return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
+    except (ValueError, TypeError):
+        return base
+
+
 def observed_of(rec: Recording, scenario: Scenario) -> Observed:
     """Every data message of the recording, decoded (run order per key)."""
     return observe(((m.suffix, m.data) for m in rec.messages), scenario)
 
 
-def check_recording(path: Path, name: str, tolerance: float = 0.1) -> tuple[list[Check], str]:
+def check_recording(
+    path: Path, name: str, tolerance: float = 0.1, meaning: bool = True
+) -> tuple[list[Check], str]:
     """Form and meaning checks of service ``name`` on the recording at ``path``.
 
     Returns the checks and a one-line description of what was read.
@@ -61,6 +90,7 @@ def check_recording(path: Path, name: str, tolerance: float = 0.1) -> tuple[list
     dones = [(0.0, m.data) for m in rec.by_suffix(_DONE + name)]
     if rec.run.get("clock", sc.clock) == "lockstep" and dones:
         checks.append(check_dones(dones, name))
-    checks += meaning_checks(name, observed_of(rec, sc))
+    if meaning:
+        checks += meaning_checks(name, observed_of(rec, sc))
     n = len(rec.messages)
     return checks, f"{n} messages, {note}"

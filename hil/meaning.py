@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -847,7 +847,7 @@ def check_modem(obs: Observed, fields: Mapping[str, float] | None = None) -> lis
     dev = [m for m in obs.of("link") if isinstance(m, LinkStatus)]
     if not dev:
         return [Check(None, "modem meaning", "no modem/link seen")]
-    twin = _twin_outputs(obs, "modem", "link", dev)
+    twin = [m for m in _twin_outputs(obs, "modem", "link", dev) if isinstance(m, LinkStatus)]
     by_t = {round(m.t_s, 6): m for m in twin}
     pairs = [(m, by_t[round(m.t_s, 6)]) for m in dev if round(m.t_s, 6) in by_t]
     out = [
@@ -876,7 +876,7 @@ def check_modem(obs: Observed, fields: Mapping[str, float] | None = None) -> lis
     return out
 
 
-CHECKS = {
+CHECKS: dict[str, Callable[[Observed], list[Check]]] = {
     "acquisition": check_acquisition,
     "localizer": check_localizer,
     "controller": check_controller,

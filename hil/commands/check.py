@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.commands import COMMANDS
 from hil.commands.common import add_target_args
 from shared.names import SERVICES
+
+if TYPE_CHECKING:
+    from hil.check import Check
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -18,7 +23,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "Listen to whatever claims to be service NAME and check each of its output topics: "
             "every message decodes, rates within tolerance, sequence numbers and timestamps "
             "monotonic without gaps, and for acquisition buffers the shape, sample rate and "
-            "window continuity. Prints PASS/FAIL per check; exits 1 on any FAIL."
+            "window continuity. Then check what the numbers mean against the run's truth: "
+            "acquisition buffers localised and compared with the true bearing (a wrong channel "
+            "order or polarity is named), time offset, level and SNR; localizer fixes' bias and "
+            "spread; controller, plant and modem against their emulated twin fed the same "
+            "inputs. With --recording, the same checks on an MCAP file, on its header times. "
+            "Prints PASS/FAIL per check; exits 1 on any FAIL."
         ),
     )
     p.add_argument("name", choices=SERVICES, help="the service the device claims to be")
@@ -31,6 +41,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="S",
         help="seconds to listen (default 3)",
     )
+    p.add_argument(
+        "--recording",
+        type=Path,
+        metavar="FILE.mcap",
+        help="check NAME offline in a recording (hil run --record / hil record) instead",
+    )
+    p.add_argument(
+        "--form-only", action="store_true", help="only the protocol checks, not the meaning"
+    )
     p.add_argument("--tolerance", type=float, default=0.1, help="relative rate tolerance")
     p.add_argument("--channels", type=int, help="expected channels (default: run's, else 4)")
     p.add_argument("--samples", type=int, help="expected samples per buffer (default 500)")
@@ -38,7 +57,38 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.set_defaults(func=run)
 
 
+def _report(name: str, checks: list[Check]) -> int:
+    for c in checks:
+        print(c.line())
+    failed = [c for c in checks if c.ok is False]
+    passed = sum(1 for c in checks if c.ok)
+    verdict = "FAIL" if failed else "PASS"
+    print(
+        f"check {name}: {verdict} ({passed} passed, {len(failed)} failed, "
+        f"{len(checks) - passed - len(failed)} skipped)"
+    )
+    return 1 if failed else 0
+
+
+def _offline(args: argparse.Namespace) -> int:
+    from hil.check_offline import check_recording
+
+    path: Path = args.recording
+    if not path.is_file():
+        print(f"hil check: --recording {path}: no such file", file=sys.stderr)
+        return 2
+    try:
+        checks, note = check_recording(path, args.name, args.tolerance, not args.form_only)
+    except (OSError, ValueError) as exc:  # not an MCAP file, or a broken one
+        print(f"hil check: --recording {path}: cannot read: {exc}", file=sys.stderr)
+        return 2
+    print(f"hil check {args.name}: recording {path} ({note})", flush=True)
+    return _report(args.name, checks)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.recording is not None:
+        return _offline(args)
     from hil.check import Expect, expect_from_run, run_check
     from hil.join import JoinError, open_session, resolve_target
 
@@ -61,16 +111,15 @@ def run(args: argparse.Namespace) -> int:
             f"{', '.join(target.connect)} ({target.base})",
             flush=True,
         )
-        checks = run_check(session, target, args.name, args.listen_s, args.tolerance, expect)
+        checks = run_check(
+            session,
+            target,
+            args.name,
+            args.listen_s,
+            args.tolerance,
+            expect,
+            meaning=not args.form_only,
+        )
     finally:
         session.close()
-    for c in checks:
-        print(c.line())
-    failed = [c for c in checks if c.ok is False]
-    passed = sum(1 for c in checks if c.ok)
-    verdict = "FAIL" if failed else "PASS"
-    print(
-        f"check {args.name}: {verdict} ({passed} passed, {len(failed)} failed, "
-        f"{len(checks) - passed - len(failed)} skipped)"
-    )
-    return 1 if failed else 0
+    return _report(args.name, checks)
