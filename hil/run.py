@@ -12,6 +12,7 @@ from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario
+from hil.shadow import shadow_run
 from shared.config import to_mapping
 from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.names import SERVICES
@@ -163,17 +164,22 @@ def execute(
     wait_s: float | None = None,
     record: Path | None = None,
     listen: tuple[str, ...] = (),
+    shadow: bool = False,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
-    with ``record``, every message of the run to that MCAP file (hil/record.py)."""
+    with ``record``, every message of the run to that MCAP file (hil/record.py); with
+    ``shadow``, the emulated twin of each external service beside it (hil/shadow.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
-    with recording_run(record, opts, meta) as rec_opts:
-        rec = run_scenario(sc, rec_opts)
+    with (
+        recording_run(record, opts, meta) as rec_opts,
+        shadow_run(rec_opts, external if shadow else ()) as (run_opts, _),
+    ):
+        rec = run_scenario(sc, run_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external

@@ -38,6 +38,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message")
     p.add_argument(
+        "--shadow",
+        action="store_true",
+        help="with --external: run the emulated twin of each external service on the same "
+        "inputs (outputs under PREFIX/VEHICLE/shadow/..., read by nothing) and write "
+        "OUT/shadow.json and OUT/shadow.png: per output field, max and RMS difference and when "
+        "they first part",
+    )
+    p.add_argument(
         "--listen",
         action="append",
         default=[],
@@ -58,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
         external = parse_external(args.external)
     except ValueError as exc:
         print(f"hil run: --external: {exc}", file=sys.stderr)
+        return 2
+    if args.shadow and not external:
+        print("hil run: --shadow needs --external NAME (a twin shadows a device)", file=sys.stderr)
         return 2
     if external and args.clock is None:
         args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
@@ -81,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
             wait_s=args.wait,
             record=args.record,
             listen=tuple(args.listen),
+            shadow=args.shadow,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
@@ -92,4 +104,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
     if args.record:
         print(f"  every message in {args.record}")
+    if args.shadow:
+        _print_shadow(out)
     return 0
+
+
+def _print_shadow(out: Path) -> None:
+    import json
+
+    from hil.shadow import summary_lines
+
+    try:
+        report = json.loads((out / "shadow.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        print(f"  shadow: no report ({exc})")
+        return
+    for line in summary_lines(report):
+        print(line)
+    print(f"  shadow twin: {out}/shadow.json, {out}/shadow.png")

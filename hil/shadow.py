@@ -1,0 +1,411 @@
+"""Shadow twin: the emulated service runs beside an external device, on the same inputs.
+
+``hil run ... --external NAME --shadow`` starts, for each external NAME, the emulated service
+as a *twin* (``python -m hil.shadow NAME --config OUT/config/NAME.json``): it subscribes to
+the same inputs as the device (the real upstreams' messages and dones) but publishes its
+outputs, and its lockstep dones, under ``PREFIX/VEHICLE/shadow/...``, which no service reads;
+its liveliness token and status are ``alive/shadow_NAME``, ``status/shadow_NAME``. The run
+itself is driven by the device alone. Faults of the scenario are not applied to the twin.
+
+A collector session records the device's outputs and the twin's; when the run ends,
+``OUT/shadow.json`` gives, per output field, the largest and the RMS difference (device minus
+twin, paired by header time) and the first time they part by more than the field's tolerance
+(:data:`TOLERANCES`), and ``OUT/shadow.png`` plots |difference| against time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.check import service_class
+from hil.launcher import RunOptions
+from hil.meaning import CONTROLLER_FIELDS, MODEM_FIELDS, PLANT_FIELDS
+from shared.bus import Bus, BusConfig, TopicPublisher, query_json, zenoh_config
+from shared.config import from_mapping, load_yaml
+from shared.geometry import wrap_angle
+from shared.protocol import TOPICS, AcqBuffer, DecodeError, Message, Topic, decode
+from shared.runtime import Runner, RuntimeConfig, _die_with_parent
+
+SHADOW = "shadow"
+TOLERANCES: dict[str, dict[str, float]] = {
+    "buffer": {"samples": 0.05, "t0_s": 1e-6},
+    "fix": {"e_x_m": 0.5, "e_y_m": 0.5, "range_m": 0.5, "valid": 0.5},
+    "thrust": dict(CONTROLLER_FIELDS),
+    "auv_truth": dict(PLANT_FIELDS),
+    "nav": {"heading_rad": math.radians(1.0), "u_mps": 0.02, "v_mps": 0.02, "depth_m": 0.05},
+    "link": dict(MODEM_FIELDS),
+    "ship_truth": {"x_m": 0.01, "y_m": 0.01, "heading_rad": math.radians(0.5)},
+    "telemetry": {"heading_rad": math.radians(0.5), "speed_mps": 0.01},
+    "beacon": {"freq_hz": 1e-6, "amplitude": 1e-6, "phase0_rad": 1e-6},
+}
+"""Per output topic, the fields compared and how far device and twin may differ (their
+units; acquisition ``samples`` in physical units, samples / gain: the two noise draws differ,
+so the tolerance sits above a few noise standard deviations of the emulated channel)."""
+
+
+def shadow_key(prefix: str, vehicle: str, suffix: str) -> str:
+    """Where a twin publishes what its service would put on ``suffix``."""
+    return f"{prefix}/{vehicle}/{SHADOW}/{suffix}"
+
+
+# ---------------------------------------------------------------------------------------------
+# The twin process
+
+
+class _ShadowPublisher(TopicPublisher):
+    """A TopicPublisher on the shadow key of its topic."""
+
+    def __init__(self, bus: Bus, topic: Topic) -> None:  # no super(): another key
+        self._bus = bus
+        self.topic = topic
+        self.key = shadow_key(bus.cfg.prefix, bus.cfg.vehicle, topic.suffix)
+        self._pub = bus.session.declare_publisher(self.key)
+        self._seq = 0
+        self.put_count = 0
+
+
+def twin_runner(name: str, config_path: Path) -> Runner:
+    """A Runner of the emulated ``name`` whose outputs, done and presence are shadow keys."""
+    cls = service_class(name)
+    where = str(config_path)
+    data = dict(load_yaml(config_path))
+    bus_cfg = from_mapping(BusConfig, data.get("bus") or {}, where, "bus")
+    runtime = from_mapping(RuntimeConfig, data.get("runtime") or {}, where, "runtime")
+    cfg: Any = from_mapping(cls.CONFIG, data.get("service") or {}, where, "service")
+
+    def setup(bus: Bus) -> None:
+        bus.name = f"{SHADOW}_{name}"  # alive/shadow_NAME, status/shadow_NAME
+        for t in cls.OUTPUTS:
+            bus._publishers[t] = _ShadowPublisher(bus, TOPICS[t])
+
+    runner = Runner(cls, cfg, bus_cfg, runtime, setup)
+    runner._done_key = shadow_key(bus_cfg.prefix, bus_cfg.vehicle, f"clock/done/{name}")
+    return runner
+
+
+def twin_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m hil.shadow NAME --config FILE``: serve the twin until SIGTERM/SIGINT."""
+    p = argparse.ArgumentParser(prog="python -m hil.shadow", description=__doc__)
+    p.add_argument("name", help="the service to shadow")
+    p.add_argument("--config", type=Path, required=True, help="the service's config JSON")
+    args = p.parse_args(argv)
+    _die_with_parent()
+    sys.setswitchinterval(0.0005)  # as a service (shared/runtime.py): prompt deliveries
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    try:
+        runner = twin_runner(args.name, args.config)
+    except Exception as exc:  # config or session: say which and stop
+        print(f"shadow {args.name}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+    def wait_signal() -> None:
+        signal.sigwait({signal.SIGTERM, signal.SIGINT})
+        runner.stop.set()
+
+    threading.Thread(target=wait_signal, daemon=True).start()
+    try:
+        runner.run()
+    finally:
+        runner.close()
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Comparing
+
+
+def _values(msg: Message, field: str) -> NDArray[np.float64]:
+    v = getattr(msg, field)
+    if isinstance(msg, AcqBuffer) and field == "samples":
+        return np.asarray(v, dtype=np.float64).ravel() / msg.gain
+    return np.asarray(v, dtype=np.float64).ravel()
+
+
+def compare_outputs(
+    topic: str,
+    device: Sequence[Message],
+    twin: Sequence[Message],
+    tolerances: Mapping[str, float] | None = None,
+) -> dict[str, Any]:
+    """Per field: paired count, max and RMS |device - twin|, first time over the tolerance,
+    and the (t_s, max |diff|) series for the figure."""
+    tol = dict(tolerances or TOLERANCES.get(topic, {}))
+    by_t = {round(m.t_s, 6): m for m in twin}
+    pairs = [(a, by_t[round(a.t_s, 6)]) for a in device if round(a.t_s, 6) in by_t]
+    out: dict[str, Any] = {"n_device": len(device), "n_twin": len(twin), "n_paired": len(pairs)}
+    fields: dict[str, Any] = {}
+    for name, t in tol.items():
+        series, sq, n, first = [], 0.0, 0, None
+        for a, b in pairs:
+            va, vb = _values(a, name), _values(b, name)
+            if va.shape != vb.shape:
+                d = np.array([math.inf])
+            else:
+                d = va - vb
+                if name.endswith("_rad"):
+                    d = np.asarray(wrap_angle(d))
+            worst = float(np.max(np.abs(d))) if d.size else 0.0
+            series.append((a.t_s, worst))
+            if math.isfinite(worst):
+                sq += float(np.sum(d * d))
+                n += d.size
+            if first is None and worst > t:
+                first = a.t_s
+        fields[name] = {
+            "tolerance": t,
+            "max_abs": max((w for _, w in series), default=None),
+            "rms": math.sqrt(sq / n) if n else None,
+            "first_part_s": first,
+            "series": series,
+        }
+    out["fields"] = fields
+    return out
+
+
+def shadow_report(
+    collected: Mapping[str, Mapping[str, Sequence[Message]]],
+    names: Sequence[str],
+) -> dict[str, Any]:
+    """``{name: {topic: compare_outputs(...)}}`` from ``collected[who][topic]``, who in
+    ``device``/``twin``; series left out (see :func:`plot_shadow`)."""
+    report: dict[str, Any] = {"tolerances": TOLERANCES, "services": {}}
+    for name in names:
+        per: dict[str, Any] = {}
+        for topic in service_class(name).OUTPUTS:
+            dev = collected.get("device", {}).get(topic, [])
+            twin = collected.get("twin", {}).get(topic, [])
+            if not dev and not twin:
+                continue
+            per[topic] = compare_outputs(topic, dev, twin)
+        report["services"][name] = per
+    return report
+
+
+def _without_series(report: dict[str, Any]) -> dict[str, Any]:
+    out = json.loads(json.dumps(report, default=float))
+    for per in out["services"].values():
+        for topic in per.values():
+            for f in topic["fields"].values():
+                f.pop("series", None)
+    return out
+
+
+def plot_shadow(report: dict[str, Any], path: Path) -> None:
+    """|device - twin| against time, one panel per output field, with its tolerance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        (name, topic, field, f)
+        for name, per in report["services"].items()
+        for topic, cmp in per.items()
+        for field, f in cmp["fields"].items()
+        if f["series"]
+    ]
+    n = max(len(panels), 1)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 1.8 * n + 0.6), squeeze=False)
+    for ax, (_name, topic, field, f) in zip(axes[:, 0], panels, strict=False):
+        t = [s[0] for s in f["series"]]
+        d = [s[1] for s in f["series"]]
+        ax.plot(t, d, lw=0.8, label="|device - twin|")
+        ax.axhline(f["tolerance"], color="r", ls="--", lw=0.8, label="tolerance")
+        ax.set_ylabel(f"{topic}\n{field}", fontsize=7)
+        ax.tick_params(labelsize=7)
+    if not panels:
+        axes[0, 0].text(0.5, 0.5, "no paired outputs", ha="center")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle("shadow twin: device against the emulated service on the same inputs")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def summary_lines(report: dict[str, Any]) -> list[str]:
+    """One line per compared field for the terminal."""
+    lines = []
+    for name, per in report["services"].items():
+        for topic, cmp in per.items():
+            for field, f in cmp["fields"].items():
+                mx, rms, first = f["max_abs"], f["rms"], f["first_part_s"]
+                part = "never" if first is None else f"t = {first:.2f} s"
+                lines.append(
+                    f"  shadow {name:<11} {topic + '.' + field:<22} "
+                    f"max {_g(mx)} rms {_g(rms)} (tol {f['tolerance']:g}), parts: {part}"
+                )
+    return lines
+
+
+def _g(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+# ---------------------------------------------------------------------------------------------
+# In a run
+
+
+class ShadowSet:
+    """The twins of one run and the session that collects their outputs and the devices'."""
+
+    def __init__(self, opts: RunOptions, names: Sequence[str], python: str) -> None:
+        self.opts = opts
+        self.names = tuple(names)
+        self.python = python
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.raw: list[tuple[str, str, bytes]] = []  # (who, topic, payload)
+        self._lock = threading.Lock()
+        self._session: Any = None
+        self._subs: list[Any] = []
+
+    def start(self, locator: str) -> None:
+        """Spawn each twin, collect, and wait until every twin answers its status."""
+        import zenoh
+
+        cfg_dir, log_dir = self.opts.out_dir / "config", self.opts.out_dir / "logs"
+        env = dict(os.environ, HIL_PARENT_PID=str(os.getpid()), PYTHONUNBUFFERED="1")
+        bus = BusConfig(self.opts.prefix, self.opts.vehicle, mode="peer", connect=(locator,))
+        self._session = zenoh.open(zenoh_config(bus))
+        for name in self.names:
+            for t in service_class(name).OUTPUTS:
+                topic = TOPICS[t]
+                real = topic.key(self.opts.prefix, self.opts.vehicle)
+                shadow = shadow_key(self.opts.prefix, self.opts.vehicle, topic.suffix)
+                self._subs.append(self._session.declare_subscriber(real, self._sink("device", t)))
+                self._subs.append(self._session.declare_subscriber(shadow, self._sink("twin", t)))
+            with open(log_dir / f"{SHADOW}_{name}.log", "wb") as logf:
+                self.procs[name] = subprocess.Popen(
+                    [
+                        self.python,
+                        "-m",
+                        "hil.shadow",
+                        name,
+                        "--config",
+                        str(cfg_dir / f"{name}.json"),
+                    ],
+                    stdout=logf,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    env=env,
+                    start_new_session=True,
+                )
+        deadline = time.monotonic() + 30.0
+        for name in self.names:
+            key = f"{self.opts.prefix}/{self.opts.vehicle}/status/{SHADOW}_{name}"
+            while not query_json(self._session, key, 1.0):
+                if self.procs[name].poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(
+                        f"shadow twin of {name} did not start: see "
+                        f"{log_dir / f'{SHADOW}_{name}.log'}"
+                    )
+                time.sleep(0.05)
+
+    def _sink(self, who: str, topic: str) -> Any:
+        def cb(sample: Any) -> None:
+            with self._lock:
+                self.raw.append((who, topic, sample.payload.to_bytes()))
+
+        return cb
+
+    def settle(self, quiet_s: float = 0.5, limit_s: float = 5.0) -> None:
+        """Wait until nothing new has come for ``quiet_s`` (the twins catch up)."""
+        end = time.monotonic() + limit_s
+        last, since = -1, time.monotonic()
+        while time.monotonic() < end:
+            n = len(self.raw)
+            if n != last:
+                last, since = n, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5.0)
+        for s in self._subs:
+            s.undeclare()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def collected(self) -> dict[str, dict[str, list[Message]]]:
+        out: dict[str, dict[str, list[Message]]] = {"device": {}, "twin": {}}
+        with self._lock:
+            raw = list(self.raw)
+        for who, topic, payload in raw:
+            try:
+                msg = decode(payload, TOPICS[topic].message)
+            except DecodeError:
+                continue
+            out[who].setdefault(topic, []).append(msg)
+        return out
+
+    def write(self) -> dict[str, Any]:
+        """OUT/shadow.json and OUT/shadow.png; returns the report (with series)."""
+        report = shadow_report(self.collected(), self.names)
+        path = self.opts.out_dir / "shadow.json"
+        path.write_text(json.dumps(_without_series(report), indent=1) + "\n", encoding="utf-8")
+        plot_shadow(report, self.opts.out_dir / "shadow.png")
+        return report
+
+
+@contextlib.contextmanager
+def shadow_run(opts: RunOptions, names: Sequence[str]) -> Iterator[tuple[RunOptions, list[Any]]]:
+    """``opts`` extended with shadow twins of ``names`` (unchanged when empty); the list it
+    yields receives the report once the run has ended and the files are written."""
+    result: list[Any] = []
+    if not names:
+        yield opts, result
+        return
+    holder: list[ShadowSet] = []
+
+    def on_ready(locator: str) -> None:
+        ss = ShadowSet(opts, names, opts.python)
+        holder.append(ss)
+        ss.start(locator)
+        if opts.on_ready is not None:
+            opts.on_ready(locator)
+
+    def before_stop() -> None:
+        for ss in holder:
+            ss.settle()
+        if opts.before_stop is not None:
+            opts.before_stop()
+
+    try:
+        yield dataclasses.replace(opts, on_ready=on_ready, before_stop=before_stop), result
+    finally:
+        for ss in holder:
+            ss.stop()
+            try:
+                result.append(ss.write())
+            except Exception as exc:  # the report must not mask the run's own outcome
+                print(f"shadow: cannot write the report: {exc}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(twin_main())
