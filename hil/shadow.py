@@ -44,7 +44,7 @@ from shared.runtime import Runner, RuntimeConfig, _die_with_parent
 
 SHADOW = "shadow"
 TOLERANCES: dict[str, dict[str, float]] = {
-    "buffer": {"samples": 0.05, "t0_s": 1e-6},
+    "buffer": {"samples": 0.03, "t0_s": 1e-6},
     "fix": {"e_x_m": 0.5, "e_y_m": 0.5, "range_m": 0.5, "valid": 0.5},
     "thrust": dict(CONTROLLER_FIELDS),
     "auv_truth": dict(PLANT_FIELDS),
@@ -55,8 +55,10 @@ TOLERANCES: dict[str, dict[str, float]] = {
     "beacon": {"freq_hz": 1e-6, "amplitude": 1e-6, "phase0_rad": 1e-6},
 }
 """Per output topic, the fields compared and how far device and twin may differ (their
-units; acquisition ``samples`` in physical units, samples / gain: the two noise draws differ,
-so the tolerance sits above a few noise standard deviations of the emulated channel)."""
+units). An array field (acquisition ``samples``, in physical units: samples / gain) counts
+as the RMS of its difference within each message; the device's and the twin's noise draws
+differ, so that tolerance sits well above the RMS of two noise draws of the emulated channel
+(about 0.01 at 30 dB SNR) and below what a swapped channel gives (about 0.05)."""
 
 
 def shadow_key(prefix: str, vehicle: str, suffix: str) -> str:
@@ -160,7 +162,11 @@ def compare_outputs(
                 d = va - vb
                 if name.endswith("_rad"):
                     d = np.asarray(wrap_angle(d))
-            worst = float(np.max(np.abs(d))) if d.size else 0.0
+            # An array (buffer samples) counts as the RMS of its difference in that message.
+            if d.size > 1:
+                worst = float(np.sqrt(np.mean(d * d)))
+            else:
+                worst = float(np.max(np.abs(d))) if d.size else 0.0
             series.append((a.t_s, worst))
             if math.isfinite(worst):
                 sq += float(np.sum(d * d))
