@@ -228,20 +228,29 @@ class Wiring:
         return "; ".join([p for p in [perm_text, *inv] if p]) or "as the contract"
 
 
-def permutation_effect(perm: Sequence[int], hydrophones_xy: NDArray[np.float64]) -> str:
-    """What a channel permutation does to every fix, when it is a symmetry of the array.
+def permutation_matrix(
+    perm: Sequence[int], hydrophones_xy: NDArray[np.float64]
+) -> NDArray[np.float64] | None:
+    """The 2 x 2 map M with ``e_measured = M e_true`` of a channel permutation, or None.
 
     If channel j carries hydrophone ``perm[j]`` and ``p[perm[j]] = G p[j]`` for an orthogonal G
-    (a symmetry of the array), a source at ``e`` shows at ``G^T e``; otherwise "" (the
-    permutation moves no fix rigidly).
+    (a symmetry of the array, positions ``p`` (4, 2) in the body frame), a source in direction
+    ``s`` shows in direction ``G^T s``: M = G^T. Otherwise None (no rigid map of the fixes).
     """
     p = np.asarray(hydrophones_xy, dtype=np.float64)
-    gt, *_ = np.linalg.lstsq(p, p[list(perm)], rcond=None)  # p @ G^T = p[perm]
+    gt, *_ = np.linalg.lstsq(p, p[list(perm)], rcond=None)  # p @ X = p[perm] gives X = G^T
     if not np.allclose(p @ gt, p[list(perm)], atol=1e-6) or not np.allclose(
         gt.T @ gt, np.eye(2), atol=1e-6
     ):
+        return None
+    return np.asarray(gt, dtype=np.float64)
+
+
+def permutation_effect(perm: Sequence[int], hydrophones_xy: NDArray[np.float64]) -> str:
+    """What a channel permutation does to every fix, in words ("" when not rigid or none)."""
+    m = permutation_matrix(perm, hydrophones_xy)
+    if m is None:
         return ""
-    m = gt  # the solution of p @ X = p[perm] is X = G^T, and e_measured = G^T e_true
     if np.linalg.det(m) > 0:
         ang = round(math.degrees(math.atan2(m[1, 0], m[0, 0])))
         if ang == 0:

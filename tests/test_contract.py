@@ -150,11 +150,11 @@ def test_track_columns_name_what_the_services_put_there() -> None:
             assert v == getattr(msg, name), name
     cols = _columns("ShipState")
     assert len(cols) == ships[-1].track.shape[1]
-    for msg in ships[1:]:
-        row = dict(zip(cols, msg.track[-1], strict=True))
-        assert math.isclose(row.pop("t_s"), msg.t_s, abs_tol=1e-9)
+    for ship_msg in ships[1:]:
+        row = dict(zip(cols, ship_msg.track[-1], strict=True))
+        assert math.isclose(row.pop("t_s"), ship_msg.t_s, abs_tol=1e-9)
         for name, v in row.items():
-            assert math.isclose(v, getattr(msg, name), abs_tol=1e-9), name
+            assert math.isclose(v, getattr(ship_msg, name), abs_tol=1e-9), name
 
 
 def _launcher_run_json_keys() -> set[str]:
@@ -167,7 +167,7 @@ def _launcher_run_json_keys() -> set[str]:
             and "run.json" in ast.unparse(node.args[0])
             and isinstance(node.args[1], ast.Dict)
         ):
-            return {k.value for k in node.args[1].keys if isinstance(k, ast.Constant)}
+            return {str(k.value) for k in node.args[1].keys if isinstance(k, ast.Constant)}
     raise AssertionError("hil/launcher.py writes no run.json dict")
 
 
