@@ -630,12 +630,7 @@ def check_localizer(obs: Observed, tol: LocTolerances | None = None) -> list[Che
         f"m, median bearing error {berr:.1f} deg"
     )
     if not ok:
-        mirrored = np.mean(np.sum(-e * e_true, axis=1) > 0) > 0.7
-        text += "; likely cause: " + (
-            "fixes point away from the ship (a sign or channel-order error)"
-            if mirrored
-            else "a biased estimate (depth, sound speed or baseline wrong)"
-        )
+        text += "; likely cause: " + _loc_bias_cause(e, e_true)
     out.append(Check(ok, "loc bias vs truth", text))
     nees = []
     for di, f in zip(d, good, strict=True):
@@ -659,6 +654,19 @@ def check_localizer(obs: Observed, tol: LocTolerances | None = None) -> list[Che
         )
     out.append(Check(ok, "loc spread vs cov", text))
     return out
+
+
+def _loc_bias_cause(e: NDArray[np.float64], e_true: NDArray[np.float64]) -> str:
+    flip_x = float(np.mean(e[:, 0] * e_true[:, 0] < 0)) > 0.7
+    flip_y = float(np.mean(e[:, 1] * e_true[:, 1] < 0)) > 0.7
+    upstream = "check the acquisition device first (hil check acquisition)"
+    if flip_x and flip_y:
+        return f"fixes point away from the ship (half turn: a sign error, or {upstream})"
+    if flip_x:
+        return f"fixes mirrored fore/aft (channels 1 and 2 swapped upstream? {upstream})"
+    if flip_y:
+        return f"fixes mirrored port/starboard (channels 3 and 4 swapped upstream? {upstream})"
+    return f"a biased estimate (depth, sound speed or baseline wrong), or {upstream}"
 
 
 # ---------------------------------------------------------------------------------------------
