@@ -26,7 +26,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +40,9 @@ from hil.meaning import CONTROLLER_FIELDS, MODEM_FIELDS, PLANT_FIELDS
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, zenoh_config
 from shared.config import from_mapping, load_yaml
 from shared.geometry import wrap_angle
-from shared.protocol import TOPICS, AcqBuffer, DecodeError, Message, Topic, decode
-from shared.runtime import Runner, RuntimeConfig, _die_with_parent
+from shared.names import SERVICES
+from shared.protocol import TOPICS, AcqBuffer, ClockTick, DecodeError, Message, Topic, decode
+from shared.runtime import Runner, RuntimeConfig, Service, _die_with_parent
 
 SHADOW = "shadow"
 TOLERANCES: dict[str, dict[str, float]] = {
@@ -82,6 +84,73 @@ class _ShadowPublisher(TopicPublisher):
         self.put_count = 0
 
 
+class ShadowRunner(Runner):
+    """A Runner that, in lockstep, holds each input until the step it belongs to.
+
+    Nobody waits for a twin, so it may be a tick or more behind the run: the inputs of later
+    ticks (the next command, the next fix) can arrive before it steps an earlier one. It keeps
+    them and, before the step at t_k, hands the service only those with a header time of at
+    most t_k (from a ``PREV_TICK`` producer: at most t_(k-1)), the rule
+    :func:`hil.meaning.replay_service` uses offline; readiness still counts every arrival. And
+    it steps every tick in turn, where a Runner would jump to the latest.
+    """
+
+    def __init__(
+        self,
+        service_cls: type[Service[Any]],
+        cfg: Any,
+        bus_cfg: BusConfig,
+        runtime: RuntimeConfig,
+        bus_setup: Callable[[Bus], None] | None = None,
+    ) -> None:
+        # Set before the Runner subscribes: a message may arrive during super().__init__.
+        self._held: dict[str, deque[Message]] = {n: deque() for n in service_cls.INPUTS}
+        self._prev = set(service_cls.PREV_TICK)
+        super().__init__(service_cls, cfg, bus_cfg, runtime, bus_setup)
+
+    def _handle(self, tag: str, payload: bytes) -> None:
+        if self.runtime.clock != "lockstep" or tag not in self._held:
+            super()._handle(tag, payload)  # ticks, dones; everything in realtime
+            return
+        self._taken[TOPICS[tag].id] += 1
+        try:
+            msg = decode(payload, self._expect[tag])
+        except DecodeError as exc:
+            self.bus.reject(tag, str(exc))
+            return
+        self.bus.counters.received[tag] += 1
+        self._held[tag].append(msg)
+
+    def _lockstep_advance(self) -> None:
+        """Step every tick in turn: the Runner keeps only the latest tick (a service the
+        barrier waits for cannot fall behind), a twin that has must not skip any."""
+        latest = self._tick
+        if latest is None:
+            return
+        dt = self.runtime.dt_s
+        while self._stepped < latest.tick:
+            k = self._stepped + 1
+            self._tick = (
+                latest if k == latest.tick else ClockTick(seq=0, t_s=k * dt, tick=k, dt_s=dt)
+            )
+            before = self._stepped
+            super()._lockstep_advance()
+            if self._stepped == before:  # not ready for k yet
+                break
+        self._tick = latest
+
+    def _step(self, t_s: float, k: int) -> None:
+        for name, q in self._held.items():
+            back = self.runtime.dt_s if TOPICS[name].publisher in self._prev else 0.0
+            while q and q[0].t_s <= t_s - back + 1e-9:
+                msg = q.popleft()
+                try:
+                    self.service.on_message(name, msg)
+                except Exception as exc:  # as the Runner: a bad message must not stop it
+                    self.bus.reject(name, f"handler error: {type(exc).__name__}: {exc}")
+        super()._step(t_s, k)
+
+
 def twin_runner(name: str, config_path: Path) -> Runner:
     """A Runner of the emulated ``name`` whose outputs, done and presence are shadow keys."""
     cls = service_class(name)
@@ -96,7 +165,7 @@ def twin_runner(name: str, config_path: Path) -> Runner:
         for t in cls.OUTPUTS:
             bus._publishers[t] = _ShadowPublisher(bus, TOPICS[t])
 
-    runner = Runner(cls, cfg, bus_cfg, runtime, setup)
+    runner = ShadowRunner(cls, cfg, bus_cfg, runtime, setup)
     runner._done_key = shadow_key(bus_cfg.prefix, bus_cfg.vehicle, f"clock/done/{name}")
     return runner
 
@@ -314,14 +383,39 @@ class ShadowSet:
                 )
         deadline = time.monotonic() + 30.0
         for name in self.names:
-            key = f"{self.opts.prefix}/{self.opts.vehicle}/status/{SHADOW}_{name}"
-            while not query_json(self._session, key, 1.0):
+            while not self._status(f"{SHADOW}_{name}"):
                 if self.procs[name].poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError(
                         f"shadow twin of {name} did not start: see "
                         f"{log_dir / f'{SHADOW}_{name}.log'}"
                     )
                 time.sleep(0.05)
+        self._wait_linked()
+
+    def _status(self, who: str) -> dict[str, Any]:
+        key = f"{self.opts.prefix}/{self.opts.vehicle}/status/{who}"
+        replies = query_json(self._session, key, 1.0)
+        return replies[0] if replies else {}
+
+    def _wait_linked(self, timeout_s: float = 5.0) -> None:
+        """Until each twin and every emulated service have a direct link to each other (as
+        the launcher waits for its services): before that, a message of tick 0 may reach a
+        service but not the twin that has just subscribed, and the twin would step on less."""
+        others = [n for n in SERVICES if n not in self.names]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = {n: self._status(n) for n in others}
+            zids = {n: s.get("zid") for n, s in st.items() if s.get("zid")}
+            ok = True
+            for name in self.names:
+                tw = self._status(f"{SHADOW}_{name}")
+                peers = set(tw.get("peers", ()))
+                ok = ok and set(zids.values()) <= peers
+                ok = ok and all(tw.get("zid") in st[n].get("peers", ()) for n in zids)
+            if ok:
+                return
+            time.sleep(0.05)
+        print("shadow: twins not linked to every service after 5 s", file=sys.stderr)
 
     def _sink(self, who: str, topic: str) -> Any:
         def cb(sample: Any) -> None:
