@@ -9,13 +9,18 @@ as the acquisition device (truth geometry), recorded to MCAP and shadowed by the
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from hil.record import read_mcap
 from shared.protocol import Done, decode
-from tests.bringup_util import device, run_hil, start_hil, stop, wait_run_json
+from tests.bringup_util import REPO, device, run_hil, start_hil, stop, wait_run_json
 
 pytestmark = pytest.mark.multiproc
 
@@ -25,6 +30,20 @@ FAULTS = [
 ]
 """The issue's acceptance pair; the other switches are diagnosed at unit level, on the
 device's own publishing code (tests/test_external_daq_faults.py)."""
+
+
+@contextmanager
+def service(name: str, config: Path, log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """An emulated service started by hand (standing for a device), stopped at the end."""
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", f"services.{name}", "--config", str(config)],
+            cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+    try:
+        yield proc
+    finally:
+        stop(proc)
 
 
 def lockstep_run_with_device(tmp_path: Path, fault: tuple[str, ...]) -> tuple[Path, Path]:
@@ -74,3 +93,28 @@ def test_device_faults_are_named_offline(
         hit = [ln for ln in report.splitlines() if ln.startswith(line)]
         assert hit and words in hit[0], report
         assert samples["first_part_s"] is not None, samples  # the twin parts at once
+
+
+def test_shadow_twin_of_an_emulated_device_never_parts(tmp_path: Path, no_orphans: None) -> None:
+    """The emulated controller started by hand as the 'external' device: its twin, fed the same
+    inputs, must give exactly its commands (the twin lags and is held to the lockstep rule)."""
+    out, log = tmp_path / "run", tmp_path / "hil.log"
+    launcher = start_hil(
+        "run", "nominal", "--external", "controller", "--clock", "lockstep", "--duration", "4",
+        "--out", str(out), "--shadow", "--wait", "60", log=log,
+    )  # fmt: skip
+    try:
+        wait_run_json(out, launcher)
+        cfg = out / "config" / "controller.json"
+        deadline = time.monotonic() + 30
+        while not cfg.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with service("controller", cfg, tmp_path / "controller.log"):
+            assert launcher.wait(timeout=180) == 0, log.read_text()
+    finally:
+        stop(launcher)
+    report = json.loads((out / "shadow.json").read_text())["services"]["controller"]["thrust"]
+    assert report["n_paired"] >= 40
+    for name, f in report["fields"].items():
+        assert f["max_abs"] == 0.0 and f["first_part_s"] is None, (name, f)
+    assert "shadow controller  thrust.tau_surge_n" in log.read_text()
