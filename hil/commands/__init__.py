@@ -14,7 +14,7 @@ COMMANDS: dict[str, str] = {
     "fault": "list, set or clear link impairments of a running emulation",
     "sweep": "run a grid of fault levels x controllers x seeds; tables and a plot",
     "monitor": "live table of a run's topics: rate, jitter, size, gaps, decode errors, alive",
-    "check": "check a device (or emulated service) against the protocol: PASS/FAIL per check",
+    "check": "check a device (or emulated service): protocol and meaning, live or on a recording",
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
     "bench": "measure speed and latency of the distributed emulation on this machine",
