@@ -74,6 +74,8 @@ class Observed:
     msgs: dict[str, list[Message]]
     scenario: Scenario
     undecodable: dict[str, int] = field(default_factory=dict)
+    order: list[tuple[str, int]] = field(default_factory=list)
+    """Arrival order over all topics: (topic, index into ``msgs[topic]``)."""
 
     def of(self, topic: str) -> list[Message]:
         return self.msgs.get(topic, [])
@@ -83,15 +85,20 @@ def observe(items: Iterable[tuple[str, bytes]], scenario: Scenario) -> Observed:
     """Decode ``(key suffix, payload)`` items (``acq/buffer``, ...) of the known data topics."""
     msgs: dict[str, list[Message]] = {}
     bad: dict[str, int] = {}
+    order: list[tuple[str, int]] = []
     for suffix, payload in items:
         topic = _BY_SUFFIX.get(suffix)
         if topic is None:
             continue
         try:
-            msgs.setdefault(topic.name, []).append(decode(payload, topic.message))
+            msg = decode(payload, topic.message)
         except DecodeError:
             bad[topic.name] = bad.get(topic.name, 0) + 1
-    return Observed(msgs, scenario, bad)
+            continue
+        into = msgs.setdefault(topic.name, [])
+        order.append((topic.name, len(into)))
+        into.append(msg)
+    return Observed(msgs, scenario, bad, order)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -712,12 +719,39 @@ def replay_service(
     return out.published
 
 
-def _step_times(obs: Observed, device_outputs: Sequence[Message]) -> list[float]:
-    """Lockstep: the clock's ticks; otherwise the device's own output times."""
+def _lockstep_ticks(obs: Observed) -> list[float] | None:
+    """The lockstep clock's tick times, or None when the run was not lockstep."""
     ticks = [m.t_s for m in obs.of("tick") if isinstance(m, ClockTick)]
     if len(ticks) >= 3 and max(np.diff(ticks)) < 0.5:
         return ticks
-    return sorted({m.t_s for m in device_outputs})
+    return None
+
+
+def replay_in_arrival_order(
+    cls: type[Service[Any]], cfg: Any, obs: Observed, out_topic: str, runtime: RuntimeConfig
+) -> list[tuple[str, Message]]:
+    """Realtime: run the emulated ``cls`` on the run's messages in the order they arrived.
+
+    A realtime service steps when its trigger arrives (or on its timer) with whatever inputs
+    it has by then. Replayed here: inputs are taken in as they arrived at the recorder, and
+    the twin steps where the device published ``out_topic`` (at that message's time); a
+    timer-driven service (the plant) also steps up to each input's header time before taking
+    it in, so a command holds from when it was sent. Exact only in lockstep
+    (:func:`replay_service`); in realtime the arrival order is the recorder's, not the
+    device's, so small differences remain.
+    """
+    out = _Capture()
+    svc = cls(cfg, replace(runtime, clock="realtime"), out)
+    inputs, timer = set(cls.INPUTS), cls.REALTIME_TRIGGER is None
+    for topic, i in obs.order:
+        msg = obs.msgs[topic][i]
+        if topic in inputs:
+            if timer:
+                svc.step(msg.t_s, -1)
+            svc.on_message(topic, msg)
+        elif topic == out_topic:
+            svc.step(msg.t_s, -1)
+    return out.published
 
 
 def _runtime(obs: Observed) -> RuntimeConfig:
@@ -758,15 +792,27 @@ def field_diffs(
     return out
 
 
-def _diff_line(what: str, diffs: Sequence[FieldDiff], cause: str) -> Check:
+REALTIME_RMS_FACTOR = 20.0
+"""Realtime: a twin replayed in the recorder's arrival order sees its inputs a little
+differently from the device (which nav came before which fix), so the line is judged on the
+RMS difference, against this many times each field's tolerance; lockstep is judged on every
+message against the tolerance itself."""
+
+
+def _diff_line(what: str, diffs: Sequence[FieldDiff], cause: str, realtime: bool = False) -> Check:
     if not diffs or diffs[0].n == 0:
         return Check(None, what, "no output of the device matches a twin output in time")
     parts = [f"{d.name} max {d.max_abs:.3g} rms {d.rms:.3g} (tol {d.tolerance:g})" for d in diffs]
-    bad = [d for d in diffs if d.first_part_s is not None]
+    parted = [d for d in diffs if d.first_part_s is not None]
+    bad = [d for d in diffs if d.rms > REALTIME_RMS_FACTOR * d.tolerance] if realtime else parted
     text = f"{diffs[0].n} paired: " + ", ".join(parts)
+    if parted:
+        first = min(parted, key=lambda d: d.first_part_s or 0.0)
+        text += f"; parts first at t = {first.first_part_s:.2f} s on {first.name}"
+    if realtime:
+        text += f" (realtime: judged on RMS <= {REALTIME_RMS_FACTOR:g} x tol)"
     if bad:
-        first = min(bad, key=lambda d: d.first_part_s or 0.0)
-        text += f"; parts first at t = {first.first_part_s:.2f} s on {first.name}; {cause}"
+        text += f"; {cause}"
     return Check(not bad, what, text)
 
 
@@ -774,10 +820,12 @@ def _twin_outputs(obs: Observed, name: str, topic: str, dev: Sequence[Message]) 
     from hil.check import service_class
 
     cls = service_class(name)
-    inputs = {n: obs.of(n) for n in cls.INPUTS}
-    pub = replay_service(
-        cls, getattr(obs.scenario, name), inputs, _step_times(obs, dev), _runtime(obs)
-    )
+    cfg, rt = getattr(obs.scenario, name), _runtime(obs)
+    ticks = _lockstep_ticks(obs)
+    if ticks is None:
+        pub = replay_in_arrival_order(cls, cfg, obs, topic, rt)
+    else:
+        pub = replay_service(cls, cfg, {n: obs.of(n) for n in cls.INPUTS}, ticks, rt)
     return [m for t, m in pub if t == topic]
 
 
@@ -804,6 +852,7 @@ def check_controller(obs: Observed, fields: Mapping[str, float] | None = None) -
             "ctrl vs emulated twin",
             field_diffs(dev, twin, fields or CONTROLLER_FIELDS),
             "likely cause: another control law or gains, a unit or frame error (see the sign test)",
+            _lockstep_ticks(obs) is None,
         )
     ]
     out.append(sign_test(dev, [f for f in obs.of("fix") if isinstance(f, Fix)]))
@@ -855,6 +904,7 @@ def check_plant(obs: Observed, fields: Mapping[str, float] | None = None) -> lis
             field_diffs(dev, twin, fields or PLANT_FIELDS),
             "likely cause: different vehicle parameters or start pose, a thrust sign or "
             "frame error, or commands applied a tick late or early",
+            _lockstep_ticks(obs) is None,
         )
     ]
 
@@ -867,11 +917,22 @@ def check_modem(obs: Observed, fields: Mapping[str, float] | None = None) -> lis
     twin = [m for m in _twin_outputs(obs, "modem", "link", dev) if isinstance(m, LinkStatus)]
     by_t = {round(m.t_s, 6): m for m in twin}
     pairs = [(m, by_t[round(m.t_s, 6)]) for m in dev if round(m.t_s, 6) in by_t]
+    # Rates and lengths where the flags agree (the flags are judged on their own below). In
+    # realtime the rate is left out: it is steep in the geometry, and which truth pair the
+    # device used at each step (this ship state or the last) is not in the recording.
+    realtime = _lockstep_ticks(obs) is None
+    same = {round(a.t_s, 6) for a, b in pairs if (a.in_cone, a.link_up) == (b.in_cone, b.link_up)}
+    skip = ("in_cone", "link_up", "bitrate_bps") if realtime else ("in_cone", "link_up")
     out = [
         _diff_line(
             "modem vs cone geometry",
-            field_diffs(dev, twin, fields or MODEM_FIELDS),
+            field_diffs(
+                [m for m in dev if round(m.t_s, 6) in same],
+                twin,
+                fields or {k: v for k, v in MODEM_FIELDS.items() if k not in skip},
+            ),
             "likely cause: another cone half-angle or link budget, or flags from stale truth",
+            realtime,
         )
     ]
     if pairs:

@@ -389,3 +389,32 @@ def test_ship_has_no_meaning_check_and_missing_truth_skips() -> None:
     assert meaning_checks("ship", Observed({}, Scenario()))[0].ok is None
     assert check_acquisition(Observed({}, Scenario()))[0].ok is None
     assert check_controller(Observed({}, Scenario()))[0].ok is None
+
+
+def test_realtime_run_is_replayed_in_arrival_order() -> None:
+    """Without lockstep ticks the twin takes inputs in arrival order and steps where the
+    device published; the emulated controller's own commands then pass, a negated one fails."""
+    msgs = loop_inputs()
+    sc = Scenario()
+    times = [m.t_s for m in msgs.pop("tick")]
+    good = [
+        m
+        for _, m in replay_service(ControllerService, sc.controller, msgs, times, rt())
+        if isinstance(m, ThrustCommand)
+    ]
+    by_t = {round(m.t_s, 6): m for m in good}
+    order: list[tuple[str, int]] = []
+    n = {"nav": 0, "fix": 0, "ship_truth": 0, "auv_truth": 0, "thrust": 0}
+    for k, t in enumerate(times):  # per period: nav, then the fix, then the command
+        order.append(("nav", k))
+        if k:
+            order.append(("fix", k - 1))
+        if round(t, 6) in by_t:
+            order.append(("thrust", n["thrust"]))
+            n["thrust"] += 1
+    ok = by_name(check_controller(Observed({**msgs, "thrust": list(good)}, sc, order=order)))
+    line = ok["ctrl vs emulated twin"]
+    assert line.ok and "realtime: judged on RMS" in line.reason, line
+    flipped: list[Message] = [m.replace(tau_surge_n=-m.tau_surge_n) for m in good]
+    bad = by_name(check_controller(Observed({**msgs, "thrust": flipped}, sc, order=order)))
+    assert bad["ctrl vs emulated twin"].ok is False
