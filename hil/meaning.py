@@ -697,15 +697,19 @@ def replay_service(
     inputs: Mapping[str, Sequence[Message]],
     step_times_s: Sequence[float],
     runtime: RuntimeConfig,
+    prime: Callable[[Any], None] | None = None,
 ) -> list[tuple[str, Message]]:
     """Run the emulated ``cls`` offline on recorded inputs: its outputs, in order.
 
     Before the step at ``t`` the service takes in each input message whose header time is at
     most ``t`` (inputs from a ``PREV_TICK`` producer: at most ``t - dt_s``), in arrival order;
     this is the lockstep rule of ``docs/architecture.md`` expressed on header times.
+    ``prime``, when given, sets the new service's state first (a replay joining mid-run).
     """
     out = _Capture()
     svc = cls(cfg, runtime, out)
+    if prime is not None:
+        prime(svc)
     prev = set(cls.PREV_TICK)
     queues = {n: list(inputs.get(n, ())) for n in cls.INPUTS}
     pos = dict.fromkeys(queues, 0)
@@ -728,7 +732,12 @@ def _lockstep_ticks(obs: Observed) -> list[float] | None:
 
 
 def replay_in_arrival_order(
-    cls: type[Service[Any]], cfg: Any, obs: Observed, out_topic: str, runtime: RuntimeConfig
+    cls: type[Service[Any]],
+    cfg: Any,
+    obs: Observed,
+    out_topic: str,
+    runtime: RuntimeConfig,
+    prime: Callable[[Any], None] | None = None,
 ) -> list[tuple[str, Message]]:
     """Realtime: run the emulated ``cls`` on the run's messages in the order they arrived.
 
@@ -742,6 +751,8 @@ def replay_in_arrival_order(
     """
     out = _Capture()
     svc = cls(cfg, replace(runtime, clock="realtime"), out)
+    if prime is not None:
+        prime(svc)
     inputs, timer = set(cls.INPUTS), cls.REALTIME_TRIGGER is None
     for topic, i in obs.order:
         msg = obs.msgs[topic][i]
@@ -816,17 +827,40 @@ def _diff_line(what: str, diffs: Sequence[FieldDiff], cause: str, realtime: bool
     return Check(not bad, what, text)
 
 
-def _twin_outputs(obs: Observed, name: str, topic: str, dev: Sequence[Message]) -> list[Message]:
+def _twin_outputs(
+    obs: Observed,
+    name: str,
+    topic: str,
+    dev: Sequence[Message],
+    prime: Callable[[Any], None] | None = None,
+    from_s: float = -math.inf,
+) -> list[Message]:
     from hil.check import service_class
 
     cls = service_class(name)
     cfg, rt = getattr(obs.scenario, name), _runtime(obs)
     ticks = _lockstep_ticks(obs)
     if ticks is None:
-        pub = replay_in_arrival_order(cls, cfg, obs, topic, rt)
+        pub = replay_in_arrival_order(cls, cfg, obs, topic, rt, prime)
     else:
-        pub = replay_service(cls, cfg, {n: obs.of(n) for n in cls.INPUTS}, ticks, rt)
+        ticks = [t for t in ticks if t > from_s + 1e-9]
+        pub = replay_service(cls, cfg, {n: obs.of(n) for n in cls.INPUTS}, ticks, rt, prime)
     return [m for t, m in pub if t == topic]
+
+
+def _plant_primer(first: AuvState) -> Callable[[Any], None]:
+    """Start a replayed plant from the device's first state (a live check or a recording
+    that joined mid-run), not from the scenario's start pose."""
+
+    def prime(svc: Any) -> None:
+        x = [first.x_m, first.y_m, first.psi_rad, first.u_mps, first.v_mps, first.r_rps]
+        svc.x = np.array(x)
+        svc.n_steps = round(first.t_s / svc.cfg.dt_s)
+        svc.t_s = svc.n_steps * svc.cfg.dt_s
+        svc.track = [(svc.t_s, *x)]
+        svc.next_publish_s = first.t_s + svc.cfg.publish_period_s
+
+    return prime
 
 
 CONTROLLER_FIELDS = {"tau_surge_n": 1.0, "tau_sway_n": 1.0, "tau_yaw_nm": 1.0}
@@ -897,7 +931,10 @@ def check_plant(obs: Observed, fields: Mapping[str, float] | None = None) -> lis
     dev = [m for m in obs.of("auv_truth") if isinstance(m, AuvState)]
     if not dev:
         return [Check(None, "plant meaning", "no auv/truth seen")]
-    twin = _twin_outputs(obs, "plant", "auv_truth", dev)
+    if dev[0].t_s > 1e-9:  # joined mid-run: the twin starts where the device was
+        twin = _twin_outputs(obs, "plant", "auv_truth", dev, _plant_primer(dev[0]), dev[0].t_s)
+    else:
+        twin = _twin_outputs(obs, "plant", "auv_truth", dev)
     return [
         _diff_line(
             "plant vs emulated twin",

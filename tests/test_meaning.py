@@ -418,3 +418,28 @@ def test_realtime_run_is_replayed_in_arrival_order() -> None:
     flipped: list[Message] = [m.replace(tau_surge_n=-m.tau_surge_n) for m in good]
     bad = by_name(check_controller(Observed({**msgs, "thrust": flipped}, sc, order=order)))
     assert bad["ctrl vs emulated twin"].ok is False
+
+
+def test_plant_twin_joins_mid_run_from_the_devices_first_state() -> None:
+    """A live check (or a recording) that starts at t = 2 s: the twin starts from the state
+    the device had then, not from the scenario's start pose."""
+    sc = Scenario()
+    times = [k * DT for k in range(81)]
+    thrust = [
+        ThrustCommand(seq=k + 1, t_s=t, tau_surge_n=300.0, tau_yaw_nm=40.0)
+        for k, t in enumerate(times)
+    ]
+    ticks = [ClockTick(seq=k + 1, t_s=t, tick=k) for k, t in enumerate(times)]
+    full = [
+        m
+        for n, m in replay_service(PlantService, sc.plant, {"thrust": thrust}, times, rt())
+        if n == "auv_truth"
+    ]
+    late = [m for m in full if m.t_s >= 2.0 - 1e-9]
+    msgs: dict[str, list[Message]] = {
+        "thrust": [m for m in thrust if m.t_s >= 2.0 - DT - 1e-9],
+        "tick": [m for m in ticks if m.t_s >= 2.0 - 1e-9],
+        "auv_truth": list(late),
+    }
+    got = by_name(check_plant(Observed(msgs, sc)))["plant vs emulated twin"]
+    assert got.ok and f"{len(late) - 1} paired" in got.reason, got
