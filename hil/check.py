@@ -96,43 +96,32 @@ class Listener:
         self.ticks: list[tuple[float, bytes]] = []
         self.dones: list[tuple[float, bytes]] = []
         self.alive_seen = False
-        # Everything of the run (truth included), for the checks of meaning (hil/meaning.py).
+        # One subscription takes in everything of the run (truth included, for the checks of
+        # meaning, hil/meaning.py, in arrival order) and routes NAME's outputs, the clock and
+        # NAME's dones to their lists: one callback per message.
         self.everything: list[tuple[str, bytes]] = []
+        routes: dict[str, list[tuple[float, bytes]]] = {t.suffix: self.msgs[t.name] for t in topics}
+        routes[TOPICS["tick"].suffix] = self.ticks
+        cut = len(f"{target.prefix}/{target.vehicle}/")
+        routes[done_key(target.prefix, target.vehicle, name)[cut:]] = self.dones
         self._subs: list[Any] = [
-            session.declare_subscriber(f"{target.base}/**", self._keep_all(len(target.base) + 1))
+            session.declare_subscriber(
+                f"{target.prefix}/{target.vehicle}/**", self._route(cut, routes)
+            )
         ]
-        for t in topics:
-            self._subs.append(
-                session.declare_subscriber(t.key(target.prefix, target.vehicle), self._sink(t.name))
-            )
-        self._subs.append(
-            session.declare_subscriber(
-                TOPICS["tick"].key(target.prefix, target.vehicle), self._append(self.ticks)
-            )
-        )
-        self._subs.append(
-            session.declare_subscriber(
-                done_key(target.prefix, target.vehicle, name), self._append(self.dones)
-            )
-        )
         self._lock = threading.Lock()
         self._alive_sub = session.liveliness().declare_subscriber(
             alive_key(target.prefix, target.vehicle, name), self._on_alive, history=True
         )
 
-    def _keep_all(self, cut: int) -> Any:
+    def _route(self, cut: int, routes: dict[str, list[tuple[float, bytes]]]) -> Any:
         def cb(sample: zenoh.Sample) -> None:
-            self.everything.append((str(sample.key_expr)[cut:], sample.payload.to_bytes()))
-
-        return cb
-
-    def _sink(self, topic: str) -> Any:
-        return self._append(self.msgs[topic])
-
-    @staticmethod
-    def _append(into: list[tuple[float, bytes]]) -> Any:
-        def cb(sample: zenoh.Sample) -> None:
-            into.append((time.monotonic(), sample.payload.to_bytes()))
+            t = time.monotonic()
+            suffix, payload = str(sample.key_expr)[cut:], sample.payload.to_bytes()
+            self.everything.append((suffix, payload))
+            into = routes.get(suffix)
+            if into is not None:
+                into.append((t, payload))
 
         return cb
 
