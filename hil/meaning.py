@@ -51,6 +51,7 @@ from shared.protocol import (
     LinkStatus,
     Message,
     ShipState,
+    ShipTelemetry,
     ThrustCommand,
     decode,
 )
@@ -881,10 +882,16 @@ def check_controller(obs: Observed, fields: Mapping[str, float] | None = None) -
     if not dev:
         return [Check(None, "ctrl meaning", "no thrust command seen")]
     twin = _twin_outputs(obs, "controller", "thrust", dev)
+    judged = dev
+    tel = [m for m in obs.of("telemetry") if isinstance(m, ShipTelemetry)]
+    if dev[0].t_s > 0.5 and tel:
+        # Joined mid-run (a live check): the twin has the ship's heading reference only from
+        # the first telemetry packet it sees, so the commands before it are not comparable.
+        judged = [m for m in dev if m.t_s > tel[0].t_s + 1e-9]
     out = [
         _diff_line(
             "ctrl vs emulated twin",
-            field_diffs(dev, twin, fields or CONTROLLER_FIELDS),
+            field_diffs(judged, twin, fields or CONTROLLER_FIELDS),
             "likely cause: another control law or gains, a unit or frame error (see the sign test)",
             _lockstep_ticks(obs) is None,
         )
