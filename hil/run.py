@@ -12,7 +12,6 @@ from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario
-from hil.shadow import shadow_run
 from shared.config import to_mapping
 from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.names import SERVICES
@@ -175,11 +174,14 @@ def execute(
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
-    with (
-        recording_run(record, opts, meta) as rec_opts,
-        shadow_run(rec_opts, external if shadow else ()) as (run_opts, _),
-    ):
-        rec = run_scenario(sc, run_opts)
+    with recording_run(record, opts, meta) as rec_opts:
+        if shadow and external:
+            from hil.shadow import shadow_run  # only then: it loads the checks' machinery
+
+            with shadow_run(rec_opts, external) as (run_opts, _):
+                rec = run_scenario(sc, run_opts)
+        else:
+            rec = run_scenario(sc, rec_opts)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
