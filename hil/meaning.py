@@ -1010,6 +1010,8 @@ CHECKS: dict[str, Callable[[Observed], list[Check]]] = {
 def meaning_checks(name: str, obs: Observed) -> list[Check]:
     """Every check of meaning for service ``name`` (ship: none; its truth is the reference)."""
     fn = CHECKS.get(name)
+    if name == "ship":
+        return [Check(None, "meaning", "ship is the truth itself: nothing to compare it with")]
     if fn is None:
-        return [Check(None, "meaning", f"{name} is the truth itself: nothing to compare it with")]
+        return [Check(None, "meaning", f"no check of meaning for {name} (hil/meaning.py)")]
     return fn(obs)
