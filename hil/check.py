@@ -15,8 +15,9 @@ for acquisition buffers also ``shape`` (channels x samples), ``sample rate`` and
 (``t_s = t0 + n / fs`` and each window starts where the previous ended); and for the service:
 ``alive`` (liveliness token), ``status`` (optional JSON status answer), ``clock`` (realtime:
 buffers arrive no later than the localizer accepts, measured against the run's time beacons)
-and ``done`` (lockstep: a Done for every tick). One PASS/FAIL/SKIP line per check with the
-reason; the exit status is 1 when any check fails.
+and ``done`` (lockstep: a Done for every tick). Then the checks of meaning
+(``hil/meaning.py``): the outputs against the run's truth and the emulated twin. One
+PASS/FAIL/SKIP line per check with the reason; the exit status is 1 when any check fails.
 """
 
 from __future__ import annotations
@@ -96,33 +97,32 @@ class Listener:
         self.ticks: list[tuple[float, bytes]] = []
         self.dones: list[tuple[float, bytes]] = []
         self.alive_seen = False
-        self._subs: list[Any] = []
-        for t in topics:
-            self._subs.append(
-                session.declare_subscriber(t.key(target.prefix, target.vehicle), self._sink(t.name))
-            )
-        self._subs.append(
+        # One subscription takes in everything of the run (truth included, for the checks of
+        # meaning, hil/meaning.py, in arrival order) and routes NAME's outputs, the clock and
+        # NAME's dones to their lists: one callback per message.
+        self.everything: list[tuple[str, bytes]] = []
+        routes: dict[str, list[tuple[float, bytes]]] = {t.suffix: self.msgs[t.name] for t in topics}
+        routes[TOPICS["tick"].suffix] = self.ticks
+        cut = len(f"{target.prefix}/{target.vehicle}/")
+        routes[done_key(target.prefix, target.vehicle, name)[cut:]] = self.dones
+        self._subs: list[Any] = [
             session.declare_subscriber(
-                TOPICS["tick"].key(target.prefix, target.vehicle), self._append(self.ticks)
+                f"{target.prefix}/{target.vehicle}/**", self._route(cut, routes)
             )
-        )
-        self._subs.append(
-            session.declare_subscriber(
-                done_key(target.prefix, target.vehicle, name), self._append(self.dones)
-            )
-        )
+        ]
         self._lock = threading.Lock()
         self._alive_sub = session.liveliness().declare_subscriber(
             alive_key(target.prefix, target.vehicle, name), self._on_alive, history=True
         )
 
-    def _sink(self, topic: str) -> Any:
-        return self._append(self.msgs[topic])
-
-    @staticmethod
-    def _append(into: list[tuple[float, bytes]]) -> Any:
+    def _route(self, cut: int, routes: dict[str, list[tuple[float, bytes]]]) -> Any:
         def cb(sample: zenoh.Sample) -> None:
-            into.append((time.monotonic(), sample.payload.to_bytes()))
+            t = time.monotonic()
+            suffix, payload = str(sample.key_expr)[cut:], sample.payload.to_bytes()
+            self.everything.append((suffix, payload))
+            into = routes.get(suffix)
+            if into is not None:
+                into.append((t, payload))
 
         return cb
 
@@ -401,8 +401,10 @@ def run_check(
     listen_s: float,
     tolerance: float = 0.1,
     expect: Expect | None = None,
+    meaning: bool = True,
 ) -> list[Check]:
-    """Listen ``listen_s`` seconds and return every check (see the module docstring)."""
+    """Listen ``listen_s`` seconds and return every check (see the module docstring); with
+    ``meaning``, also the checks of meaning against the run's truth (``hil/meaning.py``)."""
     cls = service_class(name)
     topics = [TOPICS[t] for t in cls.OUTPUTS]
     expect = expect or Expect()
@@ -438,6 +440,12 @@ def run_check(
             checks.append(check_age(good, epoch, expect.max_age_s, topic.suffix))
     if clock == "lockstep":
         checks.append(check_dones(lis.dones, name))
+    if meaning:
+        from hil.check_offline import scenario_of_run_dir
+        from hil.meaning import meaning_checks, observe
+
+        scenario = scenario_of_run_dir(target.run_dir)
+        checks += meaning_checks(name, observe(lis.everything, scenario))
     return checks
 
 

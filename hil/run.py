@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
@@ -165,6 +167,18 @@ def summary_table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@contextlib.contextmanager
+def _shadowed(shadow: bool, external: tuple[str, ...], opts: RunOptions) -> Iterator[RunOptions]:
+    """``opts`` with the emulated twins of the external services attached (``--shadow``)."""
+    if not (shadow and external):
+        yield opts
+        return
+    from hil.shadow import shadow_run  # only then: it loads the checks' machinery
+
+    with shadow_run(opts, external) as (run_opts, _):
+        yield run_opts
+
+
 def execute(
     sc: Scenario,
     out_dir: Path,
@@ -178,12 +192,14 @@ def execute(
     keys: Path | None = None,
     view_port: int | None = None,
     view_host: str = "127.0.0.1",
+    shadow: bool = False,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/record.py); ``secure``:
     mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
     (docs/security.md); with ``view_port``, the run live over the Foxglove WebSocket protocol
-    (hil/view.py)."""
+    (hil/view.py); with ``shadow``, the emulated twin of each external service beside it
+    (hil/shadow.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
@@ -196,7 +212,8 @@ def execute(
     live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
     with (
         recording_run(record, opts, meta, view=view) as rec_opts,
-        viewing_run(view_port, rec_opts, live, view_host) as run_opts,
+        viewing_run(view_port, rec_opts, live, view_host) as view_opts,
+        _shadowed(shadow, external, view_opts) as run_opts,
     ):
         rec = run_scenario(sc, run_opts)
     doc, series = metrics_document(sc, rec)
