@@ -43,6 +43,8 @@ def scenario_of_run_dir(run_dir: Path | None) -> Scenario:
         return base
     changes: dict[str, object] = {}
     for name in SERVICES:
+        if not hasattr(base, name):  # ship_modem: configured by the scenario's offload section
+            continue
         path = run_dir / "config" / f"{name}.json"
         try:
             data = json.loads(path.read_text(encoding="utf-8"))

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.check import Check
-from hil.scenario import Scenario
+from hil.scenario import Scenario, service_config
 from services.acquisition.core import AcousticChannelConfig, synthesize_buffer
 from services.acquisition.core import BeaconParams as Tone
 from services.localizer.core import LocalizerConfig, localize, window_mid_time_s
@@ -839,7 +839,7 @@ def _twin_outputs(
     from hil.check import service_class
 
     cls = service_class(name)
-    cfg, rt = getattr(obs.scenario, name), _runtime(obs)
+    cfg, rt = service_config(obs.scenario, name), _runtime(obs)
     ticks = _lockstep_ticks(obs)
     if ticks is None:
         pub = replay_in_arrival_order(cls, cfg, obs, topic, rt, prime)
