@@ -174,9 +174,24 @@ def execute(
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     with recording_run(record, opts, meta) as rec_opts:
         rec = run_scenario(sc, rec_opts)
+    return write_results(sc, rec, out_dir, external)
+
+
+def write_results(
+    sc: Scenario,
+    rec: RunRecord,
+    out_dir: Path,
+    external: tuple[str, ...] = (),
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """metrics.json, series.csv and figure.png of one run into ``out_dir``; returns the
+    metrics document. ``hil run`` calls it on what its launcher collected, ``hil report`` on
+    what a recording holds (hil/report.py), so both compute the same figures."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     doc, series = metrics_document(sc, rec)
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
+    doc.update(extra or {})
     dump_json(out_dir / "metrics.json", doc)
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(

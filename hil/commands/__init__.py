@@ -17,6 +17,7 @@ COMMANDS: dict[str, str] = {
     "check": "check a device (or emulated service) against the protocol: PASS/FAIL per check",
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
+    "report": "metrics.json, series.csv and figure.png of a recording (as `hil run` writes)",
     "bench": "measure speed and latency of the distributed emulation on this machine",
 }
 """Verb -> one-line help, in the order ``hil --help`` lists them."""

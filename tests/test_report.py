@@ -1,0 +1,61 @@
+"""`hil report`: the figures of `hil run`, recomputed from a recording."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from hil.record import write_messages
+from hil.report import ReportError, report
+from hil.run import execute
+from tests.bringup_util import run_hil
+from tests.conftest import scenario
+
+REPRODUCED = ("t_a_s", "t_b_s", "time_in_cone_frac", "rmse_x_m", "rmse_y_m", "rmse_theta_rad",
+              "loc_rmse_m", "bits_delivered", "mean_bitrate_bps", "link_outage_s")
+
+
+@pytest.mark.multiproc
+def test_report_of_a_runs_recording_reproduces_its_metrics(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    sc = scenario("nominal", duration_s=8.0, seed=5)
+    rec = tmp_path / "run.mcap"
+    doc = execute(sc, tmp_path / "run", progress=False, record=rec)
+    assert doc["t_a_s"] is not None  # the run reached the cone, so t_a is a real number
+
+    res = run_hil("report", str(rec), "--out", str(tmp_path / "report"))
+    assert res.returncode == 0, res.stderr
+    assert "the scenario stored in the recording" in res.stdout
+    got = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    for key in REPRODUCED:
+        a, b = doc[key], got[key]
+        if a is None:
+            assert b is None, key
+        else:
+            assert math.isclose(a, b, rel_tol=0.0, abs_tol=1e-9), (key, a, b)
+    assert got["sim_s"] == doc["sim_s"] and got["clock"] == "lockstep"
+    for f in ("series.csv", "figure.png"):
+        assert (tmp_path / "report" / f).stat().st_size > 0
+    assert (tmp_path / "report" / "series.csv").read_bytes() == (
+        tmp_path / "run" / "series.csv"
+    ).read_bytes()
+    # Per service, what the recording holds of its outputs is what its status counted.
+    pub = {s["name"]: s["published"] for s in got["services"]}
+    for s in doc["services"]:
+        assert pub[s["name"]] == s["published"], s
+
+
+def test_report_names_what_is_missing(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.mcap"
+    write_messages(empty, [], {"prefix": "hil", "vehicle": "auv1"})
+    with pytest.raises(ReportError, match="no auv/truth message was recorded"):
+        report(empty, tmp_path / "out")
+    with pytest.raises(ReportError, match="no such file"):
+        report(tmp_path / "nope.mcap", tmp_path / "out")
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
+    with pytest.raises(ReportError, match="not a readable MCAP"):
+        report(tmp_path / "junk.mcap", tmp_path / "out")
