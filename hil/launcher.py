@@ -265,6 +265,10 @@ class Launcher:
                 key = status_key(self.opts.prefix, self.opts.vehicle, name)
                 for reply in query_json(self.bus.session, key, 1.0):
                     st[name] = reply
+            dead = self._dead_services()
+            if dead:  # a service that exits now is named at once, with its last log lines
+                name = dead[0].split(" ")[0]
+                raise RunError(f"service {dead[0]} died while starting:\n{self._log_tail(name)}")
             zids = {n: s.get("zid") for n, s in st.items()}
             if len(zids) == len(names) and all(
                 {zids[o] for o in names if o != n} <= set(st[n].get("peers", ())) for n in names

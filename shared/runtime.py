@@ -180,10 +180,16 @@ class Runner:
         self.cls = service_cls
         self.runtime = runtime
         self.bus = Bus(bus_cfg, service_cls.NAME)
-        if bus_setup is not None:
-            bus_setup(self.bus)
-        self.out = Outputs(self.bus, service_cls.OUTPUTS)
-        self.service = service_cls(cfg, runtime, self.out)
+        try:
+            if bus_setup is not None:
+                bus_setup(self.bus)
+            self.out = Outputs(self.bus, service_cls.OUTPUTS)
+            self.service = service_cls(cfg, runtime, self.out)
+        except BaseException:
+            # An open session keeps Zenoh's threads (and the process) alive: a service that
+            # cannot start must close it, or it hangs instead of exiting (issue 13).
+            self.bus.close()
+            raise
         self.stop = threading.Event()
         self._done: dict[str, Done | None] = {
             s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
@@ -211,6 +217,7 @@ class Runner:
         # them while ship and plant, the first to step, need the CPU (docs/performance.md).
         self._tick_from_dones = service_cls.takes_tick_from_dones(runtime.clock)
         self._done_key = done_key(prefix, vehicle, service_cls.NAME)
+        self._tick_key = TOPICS["tick"].key(prefix, vehicle)
         self.bus.status_extra = self._status
         # Messages are handled on Zenoh's receive thread as they arrive (Bus.subscribe_direct);
         # the main thread runs the realtime timers. The lock keeps the two from interleaving
@@ -230,6 +237,12 @@ class Runner:
             "clock": self.runtime.clock,
             "cpu_s": time.process_time() - self._cpu0,
             "epoch_monotonic": self.epoch,
+            # Realtime: this service's time on the run's clock when it answered. Host-free
+            # (monotonic clocks differ between hosts): the clock master and `hil monitor`
+            # compare it with their own clock (docs/protocol.md, "The run's epoch").
+            "t_now_s": (
+                self._now() if self.runtime.clock == "realtime" and self.epoch is not None else None
+            ),
             **self.service.status(),
         }
 
@@ -390,6 +403,13 @@ class Runner:
         next_due = self.service.realtime_phase_s()
         k_rt = 0
         wait = self.stop.wait
+        t_wait0 = time.monotonic()
+        next_wait_log = t_wait0
+        if not lockstep and self.runtime.start == "immediately":
+            log.warning(
+                "%s: bench mode (start: immediately): t = 0 is this process's own start, "
+                "not the run's epoch; other services will disagree", self.cls.NAME,
+            )
         while not self.stop.is_set():
             timeout = 0.2
             if not lockstep and self.epoch is not None:
@@ -408,7 +428,15 @@ class Runner:
                         timeout = min(timeout, max(next_due - self._now(), 0.0))
                     timeout = min(timeout, self._realtime_housekeeping())
             elif not lockstep:
-                timeout = 0.005  # waiting for the harness's first tick, taken on Zenoh's thread
+                timeout = 0.005  # waiting for the clock master's first beacon (Zenoh's thread)
+                t_wait = time.monotonic()
+                if t_wait >= next_wait_log:
+                    waited = t_wait - t_wait0
+                    log.info(
+                        "%s waiting for the clock master's time beacon on %s (%.0f s)",
+                        self.cls.NAME, self._tick_key, waited,
+                    )
+                    next_wait_log = t_wait + 10.0
             if timeout > 0:
                 wait(timeout)
 
@@ -458,7 +486,9 @@ def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
         "--start",
         choices=["first_tick", "immediately"],
         default=env("HIL_START"),
-        help="realtime: take t = 0 from the harness's first tick, or start at once [HIL_START]",
+        help="realtime: take t = 0 from the clock master's beacons (first_tick, the default: "
+        "`hil run` or `python -m services.clock`), or from this process's own start "
+        "(immediately: a bench mode for one service alone) [HIL_START]",
     )
     p.add_argument("--prefix", default=env("HIL_PREFIX"), help="key prefix [HIL_PREFIX]")
     p.add_argument("--vehicle", default=env("HIL_VEHICLE"), help="vehicle id [HIL_VEHICLE]")
@@ -545,10 +575,13 @@ def service_main(
             bus_setup(bus)
 
     try:
-        runner = Runner(service_cls, cfg, bus_cfg, runtime, setup)
+        runner = start_runner(service_cls, cfg, bus_cfg, runtime, setup)
     except Exception as exc:
         print(f"{service_cls.NAME}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    if runner is None:  # stopped by a signal while waiting for the network
+        log.info("%s stopped before it was connected", service_cls.NAME)
+        return 0
 
     def wait_signal() -> None:
         signal.sigwait({signal.SIGTERM, signal.SIGINT})
@@ -561,6 +594,40 @@ def service_main(
         runner.close()
     log.info("%s stopped", service_cls.NAME)
     return 0
+
+
+CONNECT_RETRY_S = (0.2, 0.5, 1.0, 2.0)
+"""Waits between attempts to open the session while nothing answers (the last one repeats)."""
+
+
+def start_runner(
+    service_cls: type[Service[Any]],
+    cfg: Any,
+    bus_cfg: BusConfig,
+    runtime: RuntimeConfig,
+    bus_setup: Callable[[Bus], None] | None = None,
+) -> Runner | None:
+    """A :class:`Runner`, retrying while its Zenoh session cannot be opened (a client whose
+    router is not up yet fails at once; containers start in any order). Between attempts it
+    waits for SIGTERM/SIGINT (blocked by the caller), so a stop signal ends the wait: then
+    None. Any other start-up error is raised at once."""
+    import zenoh
+
+    attempt = 0
+    while True:
+        try:
+            return Runner(service_cls, cfg, bus_cfg, runtime, bus_setup)
+        except zenoh.ZError as exc:
+            where = ", ".join(bus_cfg.connect) or "(no endpoint)"
+            if attempt == 0 or attempt % 20 == 0:
+                log.warning(
+                    "%s: cannot open a %s session to %s (%s); retrying until it answers",
+                    service_cls.NAME, bus_cfg.mode, where, exc,
+                )
+        delay = CONNECT_RETRY_S[min(attempt, len(CONNECT_RETRY_S) - 1)]
+        attempt += 1
+        if signal.sigtimedwait({signal.SIGTERM, signal.SIGINT}, delay) is not None:
+            return None
 
 
 def write_service_config(

@@ -21,7 +21,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
     p.add_argument("--controller", choices=["pd", "mpc"], help="control law (default: scenario's)")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: lockstep)")
+    p.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        help="clock (default: the scenario's, lockstep for the built-in ones; realtime when "
+        "--external is given, since an outside device keeps its own time). The run's first "
+        "line says which clock it uses and why",
+    )
     p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
@@ -30,8 +36,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--external",
         metavar="NAME[,NAME...]",
         help="do not start these services: wait for outside devices to announce them "
-        "(liveliness token on PREFIX/VEHICLE/alive/NAME); the clock becomes realtime unless "
-        "--clock lockstep (see docs/bringup.md)",
+        "(liveliness token on PREFIX/VEHICLE/alive/NAME); with it the default clock is realtime "
+        "(give --clock lockstep for a device that answers ticks; see docs/bringup.md)",
     )
     p.add_argument(
         "--wait", type=float, metavar="S", help="with --external: give up after S s (default: wait)"
@@ -59,8 +65,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"hil run: --external: {exc}", file=sys.stderr)
         return 2
+    why = "--clock"
     if external and args.clock is None:
         args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
+        why = "the default with --external: an outside device keeps its own time"
     try:
         sc = apply_cli(
             load_scenario(args.scenario), args.controller, args.clock, args.seed, args.duration
@@ -72,6 +80,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_out(sc.name)
+    if args.clock is None:
+        why = f"scenario {sc.name!r}'s clock; --clock to choose"
+    print(f"hil run: {sc.name}, {sc.clock} clock ({why})", file=sys.stderr, flush=True)
     try:
         doc = execute(
             sc,
