@@ -31,6 +31,7 @@ import zenoh
 
 from hil.scenario import Scenario
 from services.acquisition.service import AcquisitionService
+from services.clock.core import BeaconClock, ClockConfig
 from services.controller.service import ControllerService
 from services.localizer.service import LocalizerService
 from services.modem.service import ModemService
@@ -442,19 +443,17 @@ class Launcher:
     def _realtime(self, epoch: float) -> int:
         assert self.bus is not None
         tick_pub = self.bus.publisher(TOPICS["tick"])
-        k = 0
-        next_beat = epoch
+        # The launcher is the run's clock master (services/clock): the same beacons, and the
+        # epoch chosen once every service is alive and linked (docs/protocol.md).
+        beacons = BeaconClock(epoch, ClockConfig(dt_s=self.sc.dt_s))
         next_report = epoch
         end = epoch + self.sc.duration_s
         while True:
             now = time.monotonic()
             if now >= end:
                 break
-            if now >= next_beat:
-                # A time beacon for services that join late; realtime services keep their own time.
-                tick_pub.publish(ClockTick(seq=0, t_s=now - epoch, tick=k, dt_s=self.sc.dt_s))
-                k += 1
-                next_beat += 1.0
+            if beacons.due_in(now) <= 0:
+                tick_pub.publish(beacons.beacon(now))
             if now >= next_report:
                 self._progress(f"  t = {now - epoch:6.1f} / {self.sc.duration_s:g} s (realtime)")
                 next_report += max(self.sc.duration_s / 10, 1.0)

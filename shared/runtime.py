@@ -607,22 +607,33 @@ def start_runner(
     runtime: RuntimeConfig,
     bus_setup: Callable[[Bus], None] | None = None,
 ) -> Runner | None:
-    """A :class:`Runner`, retrying while its Zenoh session cannot be opened (a client whose
-    router is not up yet fails at once; containers start in any order). Between attempts it
-    waits for SIGTERM/SIGINT (blocked by the caller), so a stop signal ends the wait: then
+    """A :class:`Runner`, retrying while its Zenoh session cannot be opened (see
+    :func:`open_retrying`); None when a stop signal came first."""
+    return open_retrying(
+        lambda: Runner(service_cls, cfg, bus_cfg, runtime, bus_setup), service_cls.NAME, bus_cfg
+    )
+
+
+T = TypeVar("T")
+
+
+def open_retrying(factory: Callable[[], T], name: str, bus_cfg: BusConfig) -> T | None:
+    """``factory()``, retried while it cannot open its Zenoh session (a client whose router
+    is not up yet fails at once; containers start in any order). Between attempts it waits
+    for SIGTERM/SIGINT (which the caller has blocked), so a stop signal ends the wait: then
     None. Any other start-up error is raised at once."""
     import zenoh
 
     attempt = 0
     while True:
         try:
-            return Runner(service_cls, cfg, bus_cfg, runtime, bus_setup)
+            return factory()
         except zenoh.ZError as exc:
             where = ", ".join(bus_cfg.connect) or "(no endpoint)"
-            if attempt == 0 or attempt % 20 == 0:
+            if attempt % 20 == 0:
                 log.warning(
                     "%s: cannot open a %s session to %s (%s); retrying until it answers",
-                    service_cls.NAME, bus_cfg.mode, where, exc,
+                    name, bus_cfg.mode, where, exc,
                 )
         delay = CONNECT_RETRY_S[min(attempt, len(CONNECT_RETRY_S) - 1)]
         attempt += 1

@@ -106,7 +106,10 @@ def test_compose_file_names_existing_services() -> None:
         module = svc["command"][0]
         assert module == f"services.{name}"
         assert (root / "services" / name / "__main__.py").exists()
-    assert len(services) == 6
+    assert set(services) == {"clock", "ship", "plant", "acquisition", "localizer", "controller",
+                             "modem"}  # the six services and the realtime clock master
+    env = data["x-service"]["environment"]
+    assert env["HIL_CLOCK"] == "realtime" and "HIL_START" not in env  # t = 0 from the master
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("docker-compose is not installed (CI installs Debian's docker-compose)")

@@ -1,0 +1,86 @@
+"""Any start order works: router, clock master and services started the way compose does.
+
+Each piece is its own process with compose.yaml's environment (client mode, realtime clock,
+no self-chosen t = 0); the router listens on a Unix socket in the test's folder (the part
+zenohd plays in compose, and no port to guess). The pieces start in seeded shuffled orders
+with delays, services before the router included: a client whose router is not up retries,
+every service waits for the clock master's beacons, and the master sets t = 0 once all six
+are alive. Every time the loop must close (a modem/link message says link_up, on the
+localizer's fixes), and every service must hold the same epoch.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.bus import query_json
+from shared.names import SERVICES
+from shared.protocol import status_key
+from tests.deploy_util import PIECES, LinkWatch, compose_environment, deployment
+
+pytestmark = pytest.mark.multiproc
+
+LONG_GAP_S = 15.0  # the issue's "up to 15 s": the router comes up last, that long after
+
+
+def _orders() -> list[tuple[str, list[str], list[float]]]:
+    """(id, start order, gap before each start) for each case: one with the router last after
+    LONG_GAP_S, then seeded shuffles with gaps of up to 1.5 s."""
+    services_first = [p for p in PIECES if p != "router"] + ["router"]
+    cases = [("router-last-15s", services_first, [0.0] * 7 + [LONG_GAP_S])]
+    rng = np.random.default_rng(13)
+    for i in range(3):
+        order = [str(x) for x in rng.permutation(PIECES)]
+        gaps = [float(g) for g in np.round(rng.uniform(0.0, 1.5, len(order)), 2)]
+        cases.append((f"shuffle{i}-" + "-".join(o[:3] for o in order), order, gaps))
+    return cases
+
+
+ORDERS = _orders()
+
+
+@pytest.mark.parametrize(("order", "gaps"), [(o, g) for _i, o, g in ORDERS],
+                         ids=[i for i, _o, _g in ORDERS])
+def test_any_start_order_closes_the_loop(
+    tmp_path: Path, no_orphans: None, order: list[str], gaps: list[float]
+) -> None:
+    sock = tmp_path / "router.sock"
+    endpoint = f"unixsock-stream/{sock}"
+    env = compose_environment()
+    assert env["HIL_MODE"] == "client" and env["HIL_CLOCK"] == "realtime"
+    env["HIL_CONNECT"] = endpoint  # compose's tcp/zenoh:7447, here a socket in tmp_path
+    with deployment(tmp_path / "logs", endpoint, env) as dep:
+        for name, gap in zip(order, gaps, strict=True):
+            time.sleep(gap)
+            dep.start(name)
+        # The router is up once it says so; the watcher joins it as a client.
+        deadline = time.monotonic() + 60.0
+        while "router up" not in dep.log("router"):
+            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
+            time.sleep(0.05)
+        watch = LinkWatch(endpoint)
+        try:
+            t_up = watch.wait_closed(150.0, dep)
+            session = watch.session
+            statuses = {
+                s["name"]: s
+                for s in query_json(session, status_key("hil", "auv1", "*"), 5.0)
+                if "name" in s
+            }
+        finally:
+            watch.close()
+        assert not dep.dead(), dep.logs_tail()
+    assert t_up < 60.0, t_up  # the run's time: the AUV got there from t = 0 (nominal: ~6 s)
+    assert set(SERVICES) | {"clock"} <= set(statuses), sorted(statuses)
+    epochs = [statuses[n]["epoch_monotonic"] for n in (*SERVICES, "clock")]
+    assert all(e is not None for e in epochs), epochs
+    # One host, one monotonic clock: every service holds the master's epoch (the bug this
+    # guards against was one service 13 s off; beacon delays here are milliseconds).
+    assert max(epochs) - min(epochs) < 0.25, epochs
+    assert statuses["clock"]["epoch_from"] == "fresh"
+    for name in SERVICES:
+        assert statuses[name]["rejected"] == 0, statuses[name]
