@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from shared.bus import query_json
 from shared.names import SERVICES
@@ -84,3 +86,51 @@ def test_any_start_order_closes_the_loop(
     assert statuses["clock"]["epoch_from"] == "fresh"
     for name in SERVICES:
         assert statuses[name]["rejected"] == 0, statuses[name]
+
+
+def _statuses(session: zenoh.Session, timeout_s: float = 3.0) -> dict[str, dict[str, Any]]:
+    return {
+        str(s["name"]): s
+        for s in query_json(session, status_key("hil", "auv1", "*"), timeout_s)
+        if "name" in s
+    }
+
+
+def test_clock_master_restart_keeps_the_epoch(tmp_path: Path, no_orphans: None) -> None:
+    endpoint = f"unixsock-stream/{tmp_path / 'router.sock'}"
+    env = {**compose_environment(), "HIL_CONNECT": endpoint}
+    with deployment(tmp_path / "logs", endpoint, env) as dep:
+        for name in PIECES:
+            dep.start(name)
+        deadline = time.monotonic() + 60.0
+        while "router up" not in dep.log("router"):
+            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
+            time.sleep(0.05)
+        watch = LinkWatch(endpoint)
+        try:
+            watch.wait_closed(150.0, dep)
+            before = _statuses(watch.session)
+            dep.procs["clock"].kill()  # SIGKILL: no goodbye
+            dep.procs["clock"].wait(timeout=10.0)
+            time.sleep(1.5)  # services run on without beacons meanwhile
+            dep.start("clock", cmd=None)
+            deadline = time.monotonic() + 60.0
+            while True:
+                after = _statuses(watch.session)
+                if after.get("clock", {}).get("beacons", 0):
+                    break
+                assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
+                time.sleep(0.2)
+            time.sleep(2.5)  # a few beacons of the new master reach every service
+            after = _statuses(watch.session)
+        finally:
+            watch.close()
+    assert after["clock"]["epoch_from"] == "recovered", after["clock"]
+    assert "continuing the run's epoch held by 6 services" in dep.log("clock")
+    ep = {n: float(before[n]["epoch_monotonic"]) for n in SERVICES}
+    for n in SERVICES:
+        # The new master's beacons did not move any service's t = 0 (only a beacon that
+        # arrives faster than all before may move it, and only earlier, by its delay).
+        assert abs(float(after[n]["epoch_monotonic"]) - ep[n]) < 0.01, (n, before[n], after[n])
+    master = float(after["clock"]["epoch_monotonic"])
+    assert 0.0 <= master - min(ep.values()) < 0.25, (master, ep)  # late by the answers' delay
