@@ -13,6 +13,9 @@ the numbers reached):
   through :class:`shared.bus.Bus` (a TopicPublisher, ``Bus.subscribe_direct`` as the services
   take messages in), paced every millisecond, beside ``hop_bare_us_p50``/``_p99`` from two
   bare zenoh-python processes (``scripts/bench_bare.py hop``) with the same size and pacing;
+  ``hop_netns_us_p50``/``_p99``: the same hop between two network namespaces joined by veths
+  (:mod:`hil.netns`, a separate network stack as a DAQ board on another host has; None, with
+  the reason in ``hop_netns_skipped``, where namespaces cannot be made);
 * ``ring_bare_ms_per_tick`` and ``rtf_ring_bare``: the messaging floor of a lockstep tick, five
   bare zenoh-python processes passing a 64 B message round a ring (a tick's five sequential
   hops: harness -> ship/plant -> acquisition -> localizer -> controller -> harness), and the
@@ -45,6 +48,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -64,6 +68,8 @@ KEYS = (
     "overhead_ratio",
     "hop_us_p50",
     "hop_us_p99",
+    "hop_netns_us_p50",
+    "hop_netns_us_p99",
     "hop_bare_us_p50",
     "hop_bare_us_p99",
     "e2e_ms_p50",
@@ -280,17 +286,23 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def measure_hop(n: int) -> dict[str, Any]:
-    """One-way latency through shared.bus between two processes (see the module docstring)."""
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+def measure_hop(
+    n: int,
+    ep: str | None = None,
+    recv_prefix: Sequence[str] = (),
+    send_prefix: Sequence[str] = (),
+) -> dict[str, Any]:
+    """One-way latency through shared.bus between two processes (see the module docstring);
+    each end's command may be prefixed (``ip netns exec NS``)."""
+    ep = ep or f"tcp/127.0.0.1:{_free_port()}"
     me = [sys.executable, "-m", "hil.bench"]
-    recv = _spawn([*me, "_hop_recv", ep, str(n)])
+    recv = _spawn([*recv_prefix, *me, "_hop_recv", ep, str(n)])
     send: subprocess.Popen[str] | None = None
     try:
         assert recv.stdout is not None
         if recv.stdout.readline().strip() != "ready":
             raise RuntimeError("the bench receiver did not start")
-        send = _spawn([*me, "_hop_send", ep, str(n)])
+        send = _spawn([*send_prefix, *me, "_hop_send", ep, str(n)])
         out, _ = recv.communicate(timeout=60 + n * HOP_PERIOD_S * 5)
         send.wait(timeout=30)
     finally:
@@ -300,6 +312,27 @@ def measure_hop(n: int) -> dict[str, Any]:
                 p.wait()
     lat = np.array(json.loads(out.strip().splitlines()[-1])["lat_s"])[min(50, n // 10) :]
     return {"hop_us_p50": _pct(lat, 50, 1e6), "hop_us_p99": _pct(lat, 99, 1e6), "n": int(lat.size)}
+
+
+def measure_hop_netns(n: int) -> dict[str, Any]:
+    """The hop of :func:`measure_hop` from one network namespace to another (hil/netns.py):
+    ``hop_netns_us_p50``/``_p99``, or None and ``hop_netns_skipped`` with the reason."""
+    from hil.netns import NetnsLab, unavailable
+
+    why = unavailable()
+    if why is None:
+        try:
+            with NetnsLab("bench", 2) as lab:
+                ep = f"tcp/{lab.addr(0)}:7447"  # a port of the lab's own namespace
+                hop = measure_hop(n, ep, lab.prefix(lab.hosts[0]), lab.prefix(lab.hosts[1]))
+            return {
+                "hop_netns_us_p50": hop["hop_us_p50"],
+                "hop_netns_us_p99": hop["hop_us_p99"],
+                "hop_netns_skipped": None,
+            }
+        except (RuntimeError, OSError, subprocess.SubprocessError, ValueError) as exc:
+            why = f"{type(exc).__name__}: {exc}"
+    return {"hop_netns_us_p50": None, "hop_netns_us_p99": None, "hop_netns_skipped": why}
 
 
 def _bare(args: list[str], timeout_s: float) -> dict[str, Any]:
@@ -352,6 +385,8 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
 
     _progress(progress, f"hop through shared.bus, {n_hops} x 16 KB ...")
     doc.update(measure_hop(n_hops))
+    _progress(progress, f"hop between two network namespaces, {n_hops} x 16 KB ...")
+    doc.update(measure_hop_netns(n_hops))
     _progress(progress, f"hop, bare zenoh-python, {n_hops} x 16 KB ...")
     bare = _bare(["hop", "--n", str(n_hops), "--size", "16044"], 120 + n_hops * 0.01)
     doc["hop_bare_us_p50"] = bare["hop_us"]["p50"]

@@ -68,6 +68,8 @@ def test_hil_bench_quick_json_prints_every_key(tmp_path: Path, no_orphans: None)
                 "modem",
                 "launcher",
             }
+        elif key.startswith("hop_netns") and doc["hop_netns_skipped"] is not None:
+            assert doc[key] is None  # no namespaces here: the reason is given instead
         elif key.startswith("deadline_miss_frac"):
             assert doc[key] is not None and 0.0 <= doc[key] <= 1.0
         else:
