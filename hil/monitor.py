@@ -4,6 +4,10 @@ Per key: messages, rate and jitter (over the last few seconds), payload size, se
 (and sequence numbers that went back: duplicates or reordering), decode errors with the last
 reason; plus which services hold a liveliness token. Refreshes every second until Ctrl-C;
 ``--once S`` listens S seconds, prints one table (or JSON with ``--json``) and exits.
+
+Warnings (realtime, :func:`health_warnings`): services that disagree on the run's epoch (each
+one's status ``t_now_s`` against this process's clock), and keys whose data is stale (its
+header time lags the run's clock when it arrives) or that went silent.
 """
 
 from __future__ import annotations
@@ -20,9 +24,15 @@ import numpy as np
 import zenoh
 
 from hil.join import Target
-from hil.record import header_seq, message_class_for, split_key
+from hil.record import header_seq, header_time_s, message_class_for, split_key
+from shared.bus import query_json
 from shared.names import SERVICES
 from shared.protocol import TOPICS, DecodeError, Message, decode
+
+EPOCH_TOLERANCE_S = 0.2
+"""Services whose epochs differ by more than this are named (beacon delays are ~ms)."""
+STALE_S = 1.0
+"""Data whose header time lags the run's clock by more than this on arrival is stale."""
 
 
 @dataclass
@@ -41,9 +51,13 @@ class KeyStats:
     errors: int = 0
     last_error: str = ""
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+    last_t_s: float | None = None  # header time of the newest message
+    last_arrival: float | None = None  # time.monotonic() when it arrived
 
     def add(self, payload: bytes, t_mono: float) -> None:
         self.count += 1
+        self.last_t_s = header_time_s(payload)
+        self.last_arrival = t_mono
         self.last_size = len(payload)
         self.bytes_total += len(payload)
         self.arrivals.append(t_mono)
@@ -86,6 +100,10 @@ class Monitor:
             put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
 
         self._lock = threading.Lock()
+        self.session = session
+        self.epochs: dict[str, float] = {}  # service -> its t = 0 on this process's clock
+        self.clocks: dict[str, str] = {}
+        self.beacon_epoch: float | None = None  # from the clock master's beacons
         self._sub = session.declare_subscriber(key_expr, on_sample)
         self._alive_sub = session.liveliness().declare_subscriber(
             f"{target.base}/alive/*", self._on_alive, history=True
@@ -114,6 +132,21 @@ class Monitor:
                 _p, _v, suffix = split_key(key)
                 st = self.stats[key] = KeyStats(key, message_class_for(suffix))
             st.add(payload, t)
+            if key.endswith("/clock/tick") and st.last_t_s is not None:
+                est = t - st.last_t_s  # minimum-delay filter, as the services take t = 0
+                if self.beacon_epoch is None or est < self.beacon_epoch:
+                    self.beacon_epoch = est
+
+    def check_epochs(self, timeout_s: float = 0.3) -> None:
+        """Ask every service for its time (status ``t_now_s``) and its clock."""
+        t_sent = time.monotonic()
+        for st in query_json(self.session, f"{self.target.base}/status/*", timeout_s):
+            name = str(st.get("name", "?"))
+            self.clocks[name] = str(st.get("clock", ""))
+            t_now = st.get("t_now_s")
+            if isinstance(t_now, int | float):
+                # The answer left the service between t_sent and now: take the middle.
+                self.epochs[name] = (t_sent + time.monotonic()) / 2 - float(t_now)
 
     def snapshot(self, window_s: float) -> dict[str, Any]:
         now = time.monotonic()
@@ -141,7 +174,18 @@ class Monitor:
             )
         with self._lock:
             alive = sorted(self.alive)
+        realtime = self.target.clock == "realtime" or "realtime" in self.clocks.values()
+        run_epoch = self.beacon_epoch
+        if run_epoch is None and self.epochs:
+            run_epoch = float(np.median(list(self.epochs.values())))
+        warnings = health_warnings(
+            self.epochs, list(self.stats.values()), run_epoch, now, realtime
+        ) if realtime else []
         return {
+            "warnings": warnings,
+            "epoch_offsets_ms": {
+                n: round(1e3 * (e - run_epoch), 1) for n, e in sorted(self.epochs.items())
+            } if run_epoch is not None else {},
             "connect": list(self.target.connect),
             "prefix": self.target.prefix,
             "vehicle": self.target.vehicle,
@@ -154,6 +198,56 @@ class Monitor:
     def close(self) -> None:
         self._sub.undeclare()
         self._alive_sub.undeclare()
+
+
+def health_warnings(
+    epochs: dict[str, float],
+    stats: list[KeyStats],
+    run_epoch: float | None,
+    now: float,
+    realtime: bool,
+    tolerance_s: float = EPOCH_TOLERANCE_S,
+    stale_s: float = STALE_S,
+) -> list[str]:
+    """What looks wrong in a realtime run.
+
+    Parameters
+    ----------
+    epochs : dict
+        Each service's t = 0 as ``time.monotonic()`` of this process (s).
+    stats : list of KeyStats
+        What arrived per key.
+    run_epoch : float or None
+        The run's t = 0 on the same clock (from the beacons, else the services' median).
+    now : float
+        ``time.monotonic()`` now (s).
+    realtime : bool
+        Lockstep times are simulated: nothing is checked then.
+    """
+    out: list[str] = []
+    if not realtime:
+        return out
+    if len(epochs) >= 2:
+        lo, hi = min(epochs.values()), max(epochs.values())
+        if hi - lo > tolerance_s:
+            mid = float(np.median(list(epochs.values())))
+            offs = ", ".join(f"{n} {e - mid:+.2f} s" for n, e in sorted(epochs.items()))
+            out.append(f"services disagree on the run's epoch by {hi - lo:.2f} s ({offs})")
+    for st in sorted(stats, key=lambda s: s.key):
+        _p, _v, suffix = split_key(st.key)
+        if not suffix or suffix.startswith(("clock/", "status/", "alive/")):
+            continue
+        if st.last_arrival is None:
+            continue
+        if run_epoch is not None and st.last_t_s is not None:
+            lag = (st.last_arrival - run_epoch) - st.last_t_s
+            if lag > stale_s:
+                out.append(f"{st.key}: stale data, {lag:.1f} s behind the run's clock on arrival")
+        nominal = next((t.rate_hz for t in TOPICS.values() if t.suffix == suffix), None)
+        quiet = now - st.last_arrival
+        if nominal and quiet > max(3.0 / nominal, 2.0):
+            out.append(f"{st.key}: nothing for {quiet:.1f} s (nominal {nominal:g} Hz)")
+    return out
 
 
 def _num(v: float | None, fmt: str) -> str:
@@ -183,6 +277,8 @@ def render(snap: dict[str, Any]) -> str:
         )
     if not snap["topics"]:
         lines.append("(no message yet)")
+    for w in snap.get("warnings", []):
+        lines.append(f"WARNING: {w}")
     return "\n".join(lines)
 
 

@@ -11,6 +11,8 @@ localizer's fixes), and every service must hold the same epoch.
 
 from __future__ import annotations
 
+import json
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ import zenoh
 from shared.bus import query_json
 from shared.names import SERVICES
 from shared.protocol import status_key
+from tests.bringup_util import REPO, hil_cmd
 from tests.deploy_util import PIECES, LinkWatch, compose_environment, deployment
 
 pytestmark = pytest.mark.multiproc
@@ -67,6 +70,15 @@ def test_any_start_order_closes_the_loop(
         watch = LinkWatch(endpoint)
         try:
             t_up = watch.wait_closed(150.0, dep)
+            # `hil monitor` sees nothing wrong: one epoch, no stale or silent key.
+            mon = subprocess.run(
+                hil_cmd("monitor", "--connect", endpoint, "--once", "3", "--json"),
+                cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
+            )
+            assert mon.returncode == 0, mon.stderr
+            snap = json.loads(mon.stdout)
+            assert snap["warnings"] == [], snap["warnings"]
+            assert set(snap["epoch_offsets_ms"]) >= set(SERVICES), snap["epoch_offsets_ms"]
             session = watch.session
             statuses = {
                 s["name"]: s

@@ -20,7 +20,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         description=(
             "Listen to a running emulation (or a device) and show, per key, the message rate "
             "and jitter, payload size, sequence gaps, decode errors with the last reason, and "
-            "which services are alive. Refreshes every second until Ctrl-C."
+            "which services are alive; in realtime, warnings when services disagree on the run's "
+            "epoch or a key's data is stale or silent. Refreshes every second until Ctrl-C."
         ),
     )
     p.add_argument("keyexpr", nargs="?", help="what to watch (default: PREFIX/VEHICLE/**)")
@@ -50,12 +51,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.once is not None:
             mon.pump(time.monotonic() + args.once)
+            mon.check_epochs()
             snap = mon.snapshot(max(args.once, 1e-3))
             print(json.dumps(snap, indent=1) if args.json else render(snap))
             return 0
         tty = sys.stdout.isatty()
         while not stop.is_set():
             mon.pump(time.monotonic() + 1.0)
+            mon.check_epochs()
             text = render(mon.snapshot(args.window))
             print(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"), flush=True)
         return 0
