@@ -40,7 +40,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from hil.launcher import RunOptions
-from shared.bus import BusConfig, zenoh_config
+from shared.bus import BusConfig, query_json, zenoh_config
 from shared.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -257,6 +257,7 @@ class Recorder:
 
         self._sub = self._session.declare_subscriber(self.key_expr, on_sample)
         self._barrier()
+        self._status_barrier()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -266,6 +267,14 @@ class Recorder:
         for zid in self._session.info.routers_zid():
             for _reply in self._session.get(f"@/{zid}/router", timeout=2.0):
                 pass
+
+    def _status_barrier(self) -> None:
+        """Ask every service of the run for its status. The router forwards the query on the
+        same link, after the subscription it passed on to that service, so each answer means
+        that service knows of this recorder: its next message reaches it. (Without this, the
+        first tick's messages of a service could leave before it knew, under load.)"""
+        assert self._session is not None
+        query_json(self._session, f"{self.prefix}/{self.vehicle}/status/*", 2.0)
 
     def _write_loop(self) -> None:
         assert self._log is not None
