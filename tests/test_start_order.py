@@ -146,3 +146,37 @@ def test_clock_master_restart_keeps_the_epoch(tmp_path: Path, no_orphans: None) 
         assert abs(float(after[n]["epoch_monotonic"]) - ep[n]) < 0.01, (n, before[n], after[n])
     master = float(after["clock"]["epoch_monotonic"])
     assert 0.0 <= master - min(ep.values()) < 0.25, (master, ep)  # late by the answers' delay
+
+
+def test_monitor_warns_when_services_chose_their_own_epochs(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    # compose.yaml as it was (HIL_START=immediately, no clock master): acquisition comes up
+    # 3 s after the others and its t = 0 is 3 s later than theirs.
+    endpoint = f"unixsock-stream/{tmp_path / 'router.sock'}"
+    env = {**compose_environment(), "HIL_CONNECT": endpoint, "HIL_START": "immediately"}
+    with deployment(tmp_path / "logs", endpoint, env) as dep:
+        dep.start("router")
+        for name in SERVICES:
+            if name != "acquisition":
+                dep.start(name)
+        deadline = time.monotonic() + 90.0
+        while not all("up (realtime clock)" in dep.log(n) for n in SERVICES if n != "acquisition"):
+            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
+            time.sleep(0.1)
+        time.sleep(3.0)
+        dep.start("acquisition")
+        while "up (realtime clock)" not in dep.log("acquisition"):
+            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
+            time.sleep(0.1)
+        time.sleep(1.0)
+        mon = subprocess.run(
+            hil_cmd("monitor", "--connect", endpoint, "--once", "3", "--json"),
+            cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
+        )
+    assert mon.returncode == 0, mon.stderr
+    warnings = json.loads(mon.stdout)["warnings"]
+    assert any("disagree on the run's epoch" in w and "acquisition +" in w for w in warnings), (
+        warnings
+    )
+    assert "bench mode" in dep.log("ship")  # each service said its t = 0 was its own
