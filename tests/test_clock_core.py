@@ -31,7 +31,8 @@ def test_beacons_say_the_run_time_on_a_one_second_grid() -> None:
     assert clock.due_in(51.02) == pytest.approx(0.98)
     restarted = BeaconClock(50.0, ClockConfig())  # a restarted master continuing t = 0 = 50 s
     b = restarted.beacon(57.4)
-    assert b.tick == 7 and b.t_s == pytest.approx(7.4) and restarted.due_in(57.4) == pytest.approx(0.6)
+    assert b.tick == 7 and b.t_s == pytest.approx(7.4)
+    assert restarted.due_in(57.4) == pytest.approx(0.6)
 
 
 def test_config_defaults_and_refusals(monkeypatch: pytest.MonkeyPatch) -> None:

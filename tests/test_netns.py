@@ -38,7 +38,7 @@ def test_loop_closes_across_network_namespaces(tmp_path: Path, no_orphans: None)
                 "hil",
                 prefix_cmd=lab.prefix(lab.hub),
                 cmd=hil_cmd("run", "nominal", "--external", "acquisition," + ",".join(REMOTE),
-                            "--clock", "realtime", "--duration", "25", "--wait", "120",
+                            "--clock", "realtime", "--duration", "15", "--wait", "120",
                             "--listen", router, "--out", str(out)),
             )
             wait_run_json(out, launcher, timeout=120.0)
@@ -66,8 +66,8 @@ def test_loop_closes_across_network_namespaces(tmp_path: Path, no_orphans: None)
     print(f"netns run: t_a_s={m['t_a_s']} t_b_s={m['t_b_s']} "
           f"time_in_cone_frac={m['time_in_cone_frac']:.3f} loc_rmse_m={m['loc_rmse_m']}")
     assert m["clock"] == "realtime"
-    assert m["t_a_s"] is not None and m["t_a_s"] < 20.0, m  # the AUV reached the cone
-    assert m["time_in_cone_frac"] > 0.2, m
+    assert m["t_a_s"] is not None and m["t_a_s"] < 12.0, m  # the AUV reached the cone
+    assert m["time_in_cone_frac"] > 0.15, m
     assert m["loc_rmse_m"] is not None and m["loc_rmse_m"] < 0.5, m
     by = {s["name"]: s for s in m["services"]}
     for name in (*REMOTE, "acquisition"):

@@ -31,6 +31,7 @@ def test_report_of_a_runs_recording_reproduces_its_metrics(
     assert res.returncode == 0, res.stderr
     assert "the scenario stored in the recording" in res.stdout
     got = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    print("report vs run:", {k: (doc[k], got[k]) for k in REPRODUCED})
     for key in REPRODUCED:
         a, b = doc[key], got[key]
         if a is None:

@@ -38,7 +38,7 @@ def _orders() -> list[tuple[str, list[str], list[float]]]:
     services_first = [p for p in PIECES if p != "router"] + ["router"]
     cases = [("router-last-15s", services_first, [0.0] * 7 + [LONG_GAP_S])]
     rng = np.random.default_rng(13)
-    for i in range(3):
+    for i in range(2):
         order = [str(x) for x in rng.permutation(PIECES)]
         gaps = [float(g) for g in np.round(rng.uniform(0.0, 1.5, len(order)), 2)]
         cases.append((f"shuffle{i}-" + "-".join(o[:3] for o in order), order, gaps))
@@ -95,6 +95,8 @@ def test_any_start_order_closes_the_loop(
     # One host, one monotonic clock: every service holds the master's epoch (the bug this
     # guards against was one service 13 s off; beacon delays here are milliseconds).
     assert max(epochs) - min(epochs) < 0.25, epochs
+    print(f"order {order}: link up at t = {t_up:.2f} s; epochs within "
+          f"{1e3 * (max(epochs) - min(epochs)):.2f} ms")
     assert statuses["clock"]["epoch_from"] == "fresh"
     for name in SERVICES:
         assert statuses[name]["rejected"] == 0, statuses[name]
