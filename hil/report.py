@@ -43,7 +43,7 @@ def scenario_for(rec: Recording, path: Path, scenario: str | None) -> tuple[Scen
     """The scenario to evaluate ``rec`` with, and a phrase saying where it came from."""
     if scenario is not None:
         sc = load_scenario(scenario)
-        clock = rec.run.get("clock")
+        clock = rec.run.get("clock") or recorded_clock(rec)
         if clock in ("lockstep", "realtime") and clock != sc.clock:
             sc = replace(sc, clock=clock)  # type: ignore[arg-type]
         return sc, f"scenario {scenario!r} (given)"
@@ -54,6 +54,14 @@ def scenario_for(rec: Recording, path: Path, scenario: str | None) -> tuple[Scen
         )
     sc, _ = scenario_for(rec, path, "nominal")
     return sc, "the built-in 'nominal' scenario (the recording stores none; see --scenario)"
+
+
+def recorded_clock(rec: Recording) -> str:
+    """The clock a recording was made under when its metadata does not say (``hil record
+    --connect``): lockstep runs carry the services' dones, realtime ones do not."""
+    if any(m.suffix.startswith("clock/done/") for m in rec.messages):
+        return "lockstep"
+    return "realtime"
 
 
 def decode_recorded(rec: Recording) -> tuple[dict[str, list[Any]], int]:

@@ -60,3 +60,20 @@ def test_report_names_what_is_missing(tmp_path: Path) -> None:
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
     with pytest.raises(ReportError, match="not a readable MCAP"):
         report(tmp_path / "junk.mcap", tmp_path / "out")
+
+
+def test_clock_of_a_recording_without_metadata_is_inferred(tmp_path: Path) -> None:
+    from hil.record import read_mcap
+    from hil.report import recorded_clock, scenario_for
+    from shared.protocol import ClockTick, Done
+
+    path = tmp_path / "rt.mcap"
+    tick = ClockTick(seq=1, t_s=1.0, tick=1).encode()
+    write_messages(path, [("hil/auv1/clock/tick", tick, 1)], {"prefix": "hil"})
+    rec = read_mcap(path)
+    assert recorded_clock(rec) == "realtime"
+    sc, where = scenario_for(rec, path, None)
+    assert sc.clock == "realtime" and "nominal" in where
+    done = Done(seq=1, t_s=0.0, tick=0).encode()
+    write_messages(path, [("hil/auv1/clock/done/ship", done, 1)], {"prefix": "hil"})
+    assert recorded_clock(read_mcap(path)) == "lockstep"
