@@ -23,11 +23,11 @@ Where the ship is (``--geometry``):
   ``ship/truth`` and ``auv/truth`` (as a tank's transducer rig would be driven by the
   simulation) and synthesises the phases of the true geometry, so the loop closes.
 
-Clock: in realtime (default) the first ``clock/tick`` from the harness marks t = 0 and the
-device then keeps its own time (``--free-run``: start at once on its own clock, for
-``hil check`` without a run). With ``--lockstep`` it answers each tick k with the buffer of
-[t_(k-1), t_k) and then a Done carrying its put count (truth geometry waits for the truth
-states of tick k first).
+Clock: in realtime (default) the clock master's beacons on ``clock/tick`` give t = 0 (the
+first one, then any that came with less delay) and the device keeps its own time
+(``--free-run``: start at once on its own clock, for ``hil check`` without a run). With
+``--lockstep`` it answers each tick k with the buffer of [t_(k-1), t_k) and then a Done
+carrying its put count (truth geometry waits for the truth states of tick k first).
 
 Faults on purpose (for ``hil check``): ``--bad-shape`` (4 x 400 buffers), ``--rate HZ``
 (publish at another rate than 20 Hz), ``--skip-seq N`` (lose the buffer after every N: its
@@ -181,9 +181,14 @@ class Device:
         tick, _dt = CLOCK_TICK.unpack_from(payload, HEADER.size)
         if self.args.lockstep:
             self.ticks.put((tick, h[2]))
-        elif self.epoch is None:  # realtime: the harness's first time beacon is t = h.t_s
-            self.epoch = time.monotonic() - h[2]
-            print(f"external_daq: run clock started (t = {h[2]:.3f} s)", file=sys.stderr)
+        elif not self.args.free_run:
+            # Realtime (docs/protocol.md, "The run's epoch"): the first beacon gives t = 0,
+            # and a later one only when it came with less delay (an earlier estimate).
+            est = time.monotonic() - h[2]
+            if self.epoch is None:
+                print(f"external_daq: run clock started (t = {h[2]:.3f} s)", file=sys.stderr)
+            if self.epoch is None or est < self.epoch:
+                self.epoch = est
 
     def _on_ship(self, sample: zenoh.Sample) -> None:
         self.geom.on_ship(sample.payload.to_bytes())
