@@ -23,7 +23,7 @@ Where the ship is (``--geometry``):
   ``ship/truth`` and ``auv/truth`` (as a tank's transducer rig would be driven by the
   simulation) and synthesises the phases of the true geometry, so the loop closes.
 
-Clock: in realtime (default) the harness's time beacons on ``clock/tick`` give t = 0 (the
+Clock: in realtime (default) the clock master's time beacons on ``clock/tick`` give t = 0 (the
 epoch rule of docs/protocol.md: each beacon that arrives with less delay than all before it
 moves t = 0) and the device keeps its own time in between (``--free-run``: start at once on
 its own clock, for ``hil check`` without a run). With ``--lockstep`` it answers each tick k

@@ -1,4 +1,4 @@
-"""The in-process reference run: the six services' code in one process, with no messaging.
+"""The in-process reference run: the services' code in one process, with no messaging.
 
 Each service's adapter (``services/*/service.py``, which calls the cores: ship path, plant RK4,
 acoustic synthesis, localizer + Kalman, PD/MPC, optical link budget) is instantiated with an

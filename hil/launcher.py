@@ -32,6 +32,7 @@ import zenoh
 
 from hil.scenario import Scenario, service_config
 from services.acquisition.service import AcquisitionService
+from services.clock.core import BeaconClock, ClockConfig
 from services.controller.service import ControllerService
 from services.localizer.service import LocalizerService
 from services.modem.service import ModemService
@@ -307,6 +308,10 @@ class Launcher:
                 key = status_key(self.opts.prefix, self.opts.vehicle, name)
                 for reply in query_json(self.bus.session, key, 1.0):
                     st[name] = reply
+            dead = self._dead_services()
+            if dead:  # a service that exits now is named at once, with its last log lines
+                name = dead[0].split(" ")[0]
+                raise RunError(f"service {dead[0]} died while starting:\n{self._log_tail(name)}")
             zids = {n: s.get("zid") for n, s in st.items()}
             if len(zids) == len(names) and all(
                 {zids[o] for o in names if o != n} <= set(st[n].get("peers", ())) for n in names
@@ -484,19 +489,17 @@ class Launcher:
     def _realtime(self, epoch: float) -> int:
         assert self.bus is not None
         tick_pub = self.bus.publisher(TOPICS["tick"])
-        k = 0
-        next_beat = epoch
+        # The launcher is the run's clock master (services/clock): the same beacons, and the
+        # epoch chosen once every service is alive and linked (docs/protocol.md).
+        beacons = BeaconClock(epoch, ClockConfig(dt_s=self.sc.dt_s))
         next_report = epoch
         end = epoch + self.sc.duration_s
         while True:
             now = time.monotonic()
             if now >= end:
                 break
-            if now >= next_beat:
-                # A time beacon for services that join late; realtime services keep their own time.
-                tick_pub.publish(ClockTick(seq=0, t_s=now - epoch, tick=k, dt_s=self.sc.dt_s))
-                k += 1
-                next_beat += 1.0
+            if beacons.due_in(now) <= 0:
+                tick_pub.publish(beacons.beacon(now))
             if now >= next_report:
                 self._progress(f"  t = {now - epoch:6.1f} / {self.sc.duration_s:g} s (realtime)")
                 next_report += max(self.sc.duration_s / 10, 1.0)

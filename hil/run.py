@@ -216,13 +216,27 @@ def execute(
         _shadowed(shadow, external, view_opts) as run_opts,
     ):
         rec = run_scenario(sc, run_opts)
+    return write_results(sc, rec, out_dir, external, extra={"secure": secure})
+
+
+def write_results(
+    sc: Scenario,
+    rec: RunRecord,
+    out_dir: Path,
+    external: tuple[str, ...] = (),
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """metrics.json, series.csv and figure.png of one run into ``out_dir``; returns the
+    metrics document. ``hil run`` calls it on what its launcher collected, ``hil report`` on
+    what a recording holds (hil/report.py), so both compute the same figures."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     doc, series = metrics_document(sc, rec)
     offload = offload_accounting(sc, rec, series, out_dir)
     if offload is not None:
         doc["data"] = offload[0]
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
-    doc["secure"] = secure  # mutual TLS and access control (docs/security.md)
+    doc.update(extra or {})
     dump_json(out_dir / "metrics.json", doc)
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(
@@ -245,12 +259,12 @@ def offload_accounting(
     from hil.offload import data_metrics, data_series
 
     jdir = Path(sc.offload.journal_dir) if sc.offload.journal_dir else out_dir / "offload"
+    if not jdir.is_dir():  # hil report of a recording: the journals stay with the modems
+        return None
     data = data_metrics(
         jdir, rec.statuses, rec.retired_statuses, series.t, series["bitrate_bps"]
     )
     return data, data_series(jdir)
-
-
 
 
 def parse_external(text: str | None) -> tuple[str, ...]:

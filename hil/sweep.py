@@ -5,7 +5,7 @@ KEY is a dotted path into the scenario mapping, e.g. ``faults.topics.buffer.drop
 ``faults.topics.fix.latency_ms`` (missing sections are created: the fault schema is in
 ``docs/faults.md``); ``--set`` may be repeated (the grid is their product; the plot's x axis is
 the first one). Each grid point is one full `hil run` in its own process (7 processes: the
-launcher and its six services), ``--jobs`` of them at a time. Writes::
+launcher and its services), ``--jobs`` of them at a time. Writes::
 
     OUT/sweep.csv      one row per run: the swept values, controller, seed, status, metrics
     OUT/summary.csv    per (values, controller): mean, sd, min, max over the seeds

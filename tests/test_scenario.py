@@ -107,7 +107,9 @@ def test_compose_file_names_existing_services() -> None:
         module = svc["command"][0]
         assert module == f"services.{name}"
         assert (root / "services" / name / "__main__.py").exists()
-    assert len(services) == len(SERVICES)
+    assert set(services) == {"clock", *SERVICES}  # every service and the realtime clock master
+    env = data["x-service"]["environment"]
+    assert env["HIL_CLOCK"] == "realtime" and "HIL_START" not in env  # t = 0 from the master
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("docker-compose is not installed (CI installs Debian's docker-compose)")

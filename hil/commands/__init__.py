@@ -17,6 +17,7 @@ COMMANDS: dict[str, str] = {
     "check": "check a device (or emulated service): protocol and meaning, live or on a recording",
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
+    "report": "metrics.json, series.csv and figure.png of a recording (as `hil run` writes)",
     "bench": "measure speed and latency of the distributed emulation on this machine",
     "keys": "make certificates and the access-control policy for --secure runs",
     "scenarios": "list the built-in scenarios with their descriptions",

@@ -24,7 +24,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="a YAML file, or a built-in name such as nominal (`hil scenarios` lists them all)",
     )
     p.add_argument("--controller", choices=["pd", "mpc"], help="control law (default: scenario's)")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: lockstep)")
+    p.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        help="clock (default: the scenario's, lockstep for the built-in ones; realtime when "
+        "--external is given, since an outside device keeps its own time). The run's first "
+        "line says which clock it uses and why",
+    )
     p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
@@ -33,8 +39,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--external",
         metavar="NAME[,NAME...]",
         help="do not start these services: wait for outside devices to announce them "
-        "(liveliness token on PREFIX/VEHICLE/alive/NAME); the clock becomes realtime unless "
-        "--clock lockstep (see docs/bringup.md)",
+        "(liveliness token on PREFIX/VEHICLE/alive/NAME); with it the default clock is realtime "
+        "(give --clock lockstep for a device that answers ticks; see docs/bringup.md)",
     )
     p.add_argument(
         "--wait", type=float, metavar="S", help="with --external: give up after S s (default: wait)"
@@ -123,8 +129,10 @@ def run(args: argparse.Namespace) -> int:
     if args.shadow and not external:
         print("hil run: --shadow needs --external NAME (a twin shadows a device)", file=sys.stderr)
         return 2
+    why = "--clock"
     if external and args.clock is None:
         args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
+        why = "the default with --external: an outside device keeps its own time"
     try:
         sc = apply_cli(
             load_scenario(args.scenario), args.controller, args.clock, args.seed, args.duration
@@ -149,6 +157,9 @@ def run(args: argparse.Namespace) -> int:
             "address, or make the keys with `hil keys init DIR --host ADDRESS` and use --keys",
             file=sys.stderr,
         )
+    if args.clock is None:
+        why = f"scenario {sc.name!r}'s clock; --clock to choose"
+    print(f"hil run: {sc.name}, {sc.clock} clock ({why})", file=sys.stderr, flush=True)
     try:
         doc = execute(
             sc,
