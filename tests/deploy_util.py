@@ -1,6 +1,6 @@
 """Helpers of the deployment tests: processes started the way compose.yaml starts them.
 
-Each piece (the router, the clock master, the six services) is a real process with
+Each piece (the router, the clock master, every service) is a real process with
 compose.yaml's environment (``x-service``), pointed at an endpoint the test chose; every
 process is stopped (SIGTERM, then SIGKILL) when the test ends.
 """
@@ -21,16 +21,22 @@ import yaml
 import zenoh
 
 from shared.bus import BusConfig, zenoh_config
+from shared.names import SERVICES
 from shared.protocol import TOPICS, DecodeError, LinkStatus, decode
 from tests.bringup_util import REPO, stop
 
-PIECES = ("router", "clock", "ship", "plant", "acquisition", "localizer", "controller", "modem")
+PIECES = ("router", "clock", *SERVICES)
 
 
-def compose_environment() -> dict[str, str]:
-    """The environment compose.yaml gives every emulator container."""
+def compose_environment(secure: bool = False) -> dict[str, str]:
+    """The environment compose.yaml gives every emulator container; without ``secure``, less
+    its key folder (``HIL_KEYS``): these tests put the router on a Unix socket of their own,
+    which TLS cannot run on (tests/test_secure_multiproc.py covers the secure router)."""
     doc = yaml.safe_load((REPO / "compose.yaml").read_text(encoding="utf-8"))
-    return {k: str(v) for k, v in doc["x-service"]["environment"].items()}
+    env = {k: str(v) for k, v in doc["x-service"]["environment"].items()}
+    if not secure:
+        env.pop("HIL_KEYS", None)
+    return env
 
 
 def piece_command(name: str, endpoint: str) -> list[str]:

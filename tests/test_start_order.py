@@ -4,8 +4,9 @@ Each piece is its own process with compose.yaml's environment (client mode, real
 no self-chosen t = 0); the router listens on a Unix socket in the test's folder (the part
 zenohd plays in compose, and no port to guess). The pieces start in seeded shuffled orders
 with delays, services before the router included: a client whose router is not up retries,
-every service waits for the clock master's beacons, and the master sets t = 0 once all six
-are alive. Every time the loop must close (a modem/link message says link_up, on the
+every service waits for the clock master's beacons, and the master sets t = 0 once all of them
+are alive. (compose's links are TLS; TLS needs TCP, so here the key folder is left out:
+tests/test_secure_multiproc.py starts a service against the secure router config.) Every time the loop must close (a modem/link message says link_up, on the
 localizer's fixes), and every service must hold the same epoch.
 """
 
@@ -36,7 +37,7 @@ def _orders() -> list[tuple[str, list[str], list[float]]]:
     """(id, start order, gap before each start) for each case: one with the router last after
     LONG_GAP_S, then seeded shuffles with gaps of up to 1.5 s."""
     services_first = [p for p in PIECES if p != "router"] + ["router"]
-    cases = [("router-last-15s", services_first, [0.0] * 7 + [LONG_GAP_S])]
+    cases = [("router-last-15s", services_first, [0.0] * (len(PIECES) - 1) + [LONG_GAP_S])]
     rng = np.random.default_rng(13)
     for i in range(2):
         order = [str(x) for x in rng.permutation(PIECES)]
@@ -140,7 +141,7 @@ def test_clock_master_restart_keeps_the_epoch(tmp_path: Path, no_orphans: None) 
         finally:
             watch.close()
     assert after["clock"]["epoch_from"] == "recovered", after["clock"]
-    assert "continuing the run's epoch held by 6 services" in dep.log("clock")
+    assert f"continuing the run's epoch held by {len(SERVICES)} services" in dep.log("clock")
     ep = {n: float(before[n]["epoch_monotonic"]) for n in SERVICES}
     for n in SERVICES:
         # The new master's beacons did not move any service's t = 0 (only a beacon that
