@@ -6,8 +6,9 @@ zenohd plays in compose, and no port to guess). The pieces start in seeded shuff
 with delays, services before the router included: a client whose router is not up retries,
 every service waits for the clock master's beacons, and the master sets t = 0 once all of them
 are alive. (compose's links are TLS; TLS needs TCP, so here the key folder is left out:
-tests/test_secure_multiproc.py starts a service against the secure router config.) Every time the loop must close (a modem/link message says link_up, on the
-localizer's fixes), and every service must hold the same epoch.
+tests/test_secure_multiproc.py starts a service against the secure router config.) Every
+time the loop must close (a modem/link message says link_up, on the localizer's fixes), and
+every service must hold the same epoch.
 """
 
 from __future__ import annotations
