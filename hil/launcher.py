@@ -66,6 +66,8 @@ SERVICE_CLASSES: dict[str, type[Service[Any]]] = {
         ModemService,
     )
 }
+SLOW_REPORT_S = 2.0
+"""Lockstep: a tick waiting this long for a service names it on the progress line."""
 RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
 
 
@@ -182,6 +184,7 @@ class Launcher:
             vehicle=self.opts.vehicle,
             mode="router",
             listen=self.opts.listen,
+            lease_s=self._lease_s(),
         )
         self.bus = Bus(cfg, "harness")
         all_locs = session_locators(self.bus.session)
@@ -247,7 +250,13 @@ class Launcher:
             mode="peer",
             connect=(locator,),
             listen=("tcp/127.0.0.1:0",),
+            lease_s=self._lease_s(),
         )
+
+    def _lease_s(self) -> float:
+        """The Zenoh link lease of the run's sessions: as long as the lockstep stall limit, so
+        that a service that is only slow keeps its links (and what is queued for it)."""
+        return min(max(self.sc.stall_timeout_s, 0.5), 3600.0)
 
     def _wait_mesh(self, timeout_s: float = 5.0) -> None:
         """Wait until every spawned service has a direct link to every other one.
@@ -383,11 +392,11 @@ class Launcher:
         assert self.bus is not None
         self._tick_pub = self.bus.publisher(TOPICS["tick"])
         dt = self.sc.dt_s
-        stall = self.sc.stall_timeout_s
         t_wall0 = time.monotonic()
         next_report = 0.0
         auto = not self.supervisor.spec.services
         seen_k, t_issue, last_check = -1, t_wall0, t_wall0
+        next_slow = SLOW_REPORT_S
         while True:
             with self._clock_lock:
                 k = self._k_issued
@@ -404,7 +413,7 @@ class Launcher:
                 continue
             now = time.monotonic()
             if k != seen_k:
-                seen_k, t_issue = k, now
+                seen_k, t_issue, next_slow = k, now, SLOW_REPORT_S
                 t_s = k * dt
                 if self.opts.progress and t_s >= next_report:
                     wall = now - t_wall0
@@ -423,17 +432,47 @@ class Launcher:
                         f"service {dead[0]} died at t = {t_s:.2f} s (tick {k}):\n"
                         f"{self._log_tail(name)}"
                     )
-                if pending and now - t_issue > stall:
-                    with self.alive_lock:
-                        gone = [s for s in pending if s not in self.alive]
-                    extra = f" ({', '.join(gone)} not alive)" if gone else ""
-                    raise RunError(
-                        f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
-                        f"{', '.join(pending)} within {stall:g} s{extra}"
-                    )
+                if pending:
+                    next_slow = self._check_pending(pending, k, now - t_issue, next_slow)
+                else:
+                    next_slow = SLOW_REPORT_S
             self._clock_evt.wait(0.05)
             self._clock_evt.clear()
         return n_ticks + 1
+
+    def _check_pending(
+        self, pending: list[str], k: int, waited_s: float, next_slow: float
+    ) -> float:
+        """Lockstep liveness: tick k has waited ``waited_s`` for ``pending``. A service that has
+        lost its liveliness token (for longer than a report period), or is silent beyond
+        ``stall_timeout_s``, stops the run; one that is alive but slow is waited for and named
+        every :data:`SLOW_REPORT_S`. Returns when to report next."""
+        t_s = k * self.sc.dt_s
+        limit = self.sc.stall_timeout_s
+        with self.alive_lock:
+            gone = [s for s in pending if s not in self.alive]
+        if waited_s > limit or (gone and waited_s > SLOW_REPORT_S):
+            extra = f" ({', '.join(gone)} not alive)" if gone else ""
+            raise RunError(
+                f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
+                f"{', '.join(pending)} within {min(waited_s, limit):.3g} s{extra}"
+            )
+        if waited_s < next_slow:
+            return next_slow
+        # The slow ones have every input of tick k; the others wait on them.
+        with self._clock_lock:
+            slow = [
+                s
+                for s in pending
+                if all(self._done_tick(u) >= k for u in SERVICE_CLASSES[s].SAME_TICK)
+            ] or pending
+        behind = [s for s in pending if s not in slow]
+        self._progress(
+            f"  t = {t_s:6.2f} s: waiting for {', '.join(slow)} (alive, no done for "
+            f"{waited_s:.0f} s; the run stops after {limit:g} s)"
+            + (f"; {', '.join(behind)} waiting on it" if behind else "")
+        )
+        return next_slow + SLOW_REPORT_S
 
     def _realtime(self, epoch: float) -> int:
         assert self.bus is not None

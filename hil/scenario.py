@@ -40,7 +40,9 @@ class Scenario:
     seed: int = 1
     dt_s: float = 0.05
     clock: Literal["lockstep", "realtime"] = "lockstep"
-    stall_timeout_s: float = 2.0
+    # Lockstep: an alive service that sends no done for this long stops the run (a slow one
+    # is waited for, a dead one stops it at once; docs/architecture.md).
+    stall_timeout_s: float = 60.0
     ship: ShipConfig = field(default_factory=ShipConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)

@@ -44,6 +44,10 @@ class BusConfig:
 
     ``connect``/``listen`` are Zenoh locators (``tcp/127.0.0.1:7447``); ``mode`` is the Zenoh
     session mode. ``prefix`` and ``vehicle`` start every key (``prefix/vehicle/...``).
+    ``lease_s`` is the Zenoh link lease this session announces: a peer that hears nothing from
+    it for that long closes the link (and drops what it had queued for it). It is long so that
+    a process that is only slow (stopped, or starved on a loaded machine) keeps its links and
+    its messages; a process that dies closes its sockets and is seen gone at once.
     """
 
     prefix: str = "hil"
@@ -52,8 +56,10 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     lowlatency: bool = False
+    lease_s: float = 60.0
 
     def __post_init__(self) -> None:
+        require(0.5 <= self.lease_s <= 3600, "lease_s", "must be in [0.5, 3600] s")
         require(bool(self.prefix) and "/" not in self.prefix, "prefix", "one non-empty chunk")
         require(bool(self.vehicle) and "/" not in self.vehicle, "vehicle", "one non-empty chunk")
         for ep in (*self.connect, *self.listen):
@@ -80,8 +86,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     c.insert_json5("adminspace/enabled", "true")
     c.insert_json5("open/return_conditions/connect_scouted", "false")
-    # Detect a frozen peer in about 1 s instead of the 10 s default (ZENOH_NOTES.md).
-    c.insert_json5("transport/link/tx/lease", "1000")
+    # A silent peer is dropped after lease_s (the launcher sets its stall limit): a 1 s lease
+    # dropped a service stopped or starved for longer, with the messages queued for it.
+    c.insert_json5("transport/link/tx/lease", str(round(cfg.lease_s * 1000)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
     if cfg.lowlatency:
         c.insert_json5("transport/unicast/lowlatency", "true")
