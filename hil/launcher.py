@@ -93,6 +93,8 @@ class RunOptions:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     # Called after the services' status is collected, before anything is stopped.
     before_stop: Callable[[], None] | None = None
+    # Process groups (`hil run --group`): None takes the scenario's `processes.groups`.
+    groups: tuple[tuple[str, ...], ...] | None = None
 
 
 @dataclass
@@ -147,6 +149,28 @@ class Launcher:
         self._k_issued = -1
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
+        self.groups = self._check_groups()
+
+    def _check_groups(self) -> tuple[tuple[str, ...], ...]:
+        """The run's process groups (options, else scenario), checked against the rest."""
+        from hil.scenario import normalize_groups
+
+        given = self.opts.groups if self.opts.groups is not None else self.sc.processes.groups
+        try:
+            groups = normalize_groups(given)
+        except ValueError as exc:
+            raise RunError(f"process groups: {exc}") from None
+        for g in groups:
+            ext = [n for n in g if n in self.opts.external]
+            if ext:
+                raise RunError(f"{', '.join(ext)} cannot be both external and in a group")
+            faulted = [n for n in g if self.supervisor.supervised(n)]
+            if faulted:  # killing one member would kill the whole group's process
+                raise RunError(
+                    f"{', '.join(faulted)} has service faults (kill/restart): it needs a "
+                    "process of its own, not a group"
+                )
+        return groups
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -276,7 +300,8 @@ class Launcher:
                     st[name] = reply
             zids = {n: s.get("zid") for n, s in st.items()}
             if len(zids) == len(names) and all(
-                {zids[o] for o in names if o != n} <= set(st[n].get("peers", ())) for n in names
+                {zids[o] for o in names if zids[o] != zids[n]} <= set(st[n].get("peers", ()))
+                for n in names
             ):
                 return
             if time.monotonic() > deadline:
@@ -298,7 +323,7 @@ class Launcher:
             write_service_config(
                 path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
             )
-            if name in self.opts.external:
+            if name in self.opts.external or any(name in g for g in self.groups):
                 continue
             logf = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - owned by the child
             self.procs[name] = subprocess.Popen(
@@ -310,6 +335,33 @@ class Launcher:
                 start_new_session=True,  # Ctrl-C reaches the launcher, which stops them in order
             )
             logf.close()
+        for group in self.groups:
+            self._spawn_group(group, cfg_dir, log_dir)
+
+    def _spawn_group(self, group: tuple[str, ...], cfg_dir: Path, log_dir: Path) -> None:
+        """One process for the services of ``group`` (shared/group.py), from the config files
+        written for each; its log is logs/group-A+B.log, linked from each member's log name.
+        (Under --secure the group's credentials must grant the union of its members'
+        permissions: shared.group.member_keys.)"""
+        label = "+".join(group)
+        log_path = log_dir / f"group-{label}.log"
+        for name in group:
+            link = log_dir / f"{name}.log"
+            link.unlink(missing_ok=True)
+            link.symlink_to(log_path.name)
+        logf = open(log_path, "wb")  # noqa: SIM115 - owned by the child
+        members = [f"{n}={cfg_dir / f'{n}.json'}" for n in group]
+        proc = subprocess.Popen(
+            [self.opts.python, "-m", "services.group", *members],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=_child_env(self.opts.service_env),
+            start_new_session=True,
+        )
+        logf.close()
+        for name in group:
+            self.procs[name] = proc
 
     def _wait_alive(self) -> None:
         """Wait for every liveliness token; name what is still missing every 3 s.
@@ -685,6 +737,7 @@ class Launcher:
             self._spawn(locator, 0.0)
             self._progress(
                 f"started {len(self.procs)} services ({self.sc.clock} clock) on {locator}"
+                + "".join(f"; {'+'.join(g)} in one process" for g in self.groups)
                 + (
                     f"; waiting for external {', '.join(self.opts.external)}"
                     if self.opts.external

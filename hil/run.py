@@ -163,12 +163,19 @@ def execute(
     wait_s: float | None = None,
     record: Path | None = None,
     listen: tuple[str, ...] = (),
+    groups: tuple[tuple[str, ...], ...] | None = None,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/record.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
-    opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
+    opts = RunOptions(
+        out_dir=out_dir,
+        progress=progress,
+        external=external,
+        wait_external_s=wait_s,
+        groups=groups,
+    )
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}

@@ -7,6 +7,7 @@ wrong types and out-of-range values stop the run with the file, the dotted key a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -20,6 +21,7 @@ from services.plant.service import PlantConfig
 from services.ship.service import ShipConfig
 from shared.config import ConfigError, from_mapping, load_yaml, require
 from shared.faults import FaultSpec
+from shared.names import SERVICES
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,53 @@ class MetricsConfig:
 
     rmse_from_s: float = 0.0
     rmse_to_s: float | None = None
+
+
+def normalize_groups(groups: Sequence[Sequence[str]]) -> tuple[tuple[str, ...], ...]:
+    """Process groups as given (``[["acquisition", "localizer", "controller"]]``, ``[["all"]]``)
+    -> validated tuples of service names in :data:`SERVICES` order; one-member groups dropped
+    (a service alone is its own process anyway).
+
+    Raises
+    ------
+    ValueError
+        On an unknown name or a service in two groups.
+    """
+    out: list[tuple[str, ...]] = []
+    seen: set[str] = set()
+    for g in groups:
+        names = list(SERVICES) if list(g) == ["all"] else [n.strip() for n in g if n.strip()]
+        unknown = [n for n in names if n not in SERVICES]
+        if unknown:
+            raise ValueError(
+                f"unknown service {', '.join(unknown)} in a group; one of {', '.join(SERVICES)}"
+                " (or all)"
+            )
+        twice = sorted(seen.intersection(names)) + sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"{', '.join(dict.fromkeys(twice))} in more than one group")
+        seen.update(names)
+        if len(names) > 1:
+            out.append(tuple(n for n in SERVICES if n in names))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ProcessesConfig:
+    """How the services map onto processes (``docs/architecture.md``, process groups).
+
+    ``groups``: each list of services runs in one process, linked in memory
+    (``shared/group.py``); ``[all]`` puts all six in one. Every other service runs in its own
+    process (the default: one process per service).
+    """
+
+    groups: tuple[tuple[str, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        try:
+            normalize_groups(self.groups)
+        except ValueError as exc:
+            require(False, "groups", str(exc))
 
 
 @dataclass(frozen=True)
@@ -51,6 +100,7 @@ class Scenario:
     modem: ModemConfig = field(default_factory=ModemConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     faults: FaultSpec = field(default_factory=FaultSpec)  # docs/faults.md
+    processes: ProcessesConfig = field(default_factory=ProcessesConfig)
 
     def __post_init__(self) -> None:
         require(0 < self.duration_s <= 86400, "duration_s", "must be in (0, 86400] s")

@@ -190,9 +190,12 @@ class Bus:
         Endpoints, mode and key prefix.
     name : str
         The service name (used for the liveliness token, status key and logs).
+    session : zenoh.Session, optional
+        An open session to use instead of opening one (the services of a process group share
+        their process's session, ``shared/group.py``); it is then not closed by :meth:`close`.
     """
 
-    def __init__(self, cfg: BusConfig, name: str) -> None:
+    def __init__(self, cfg: BusConfig, name: str, session: zenoh.Session | None = None) -> None:
         self.cfg = cfg
         self.name = name
         self.counters = Counters()
@@ -200,7 +203,8 @@ class Bus:
         # Only effective before this process's first session; inherited by the services the
         # launcher starts. The environment wins.
         os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
-        self.session = zenoh.open(zenoh_config(cfg))
+        self._own_session = session is None
+        self.session = zenoh.open(zenoh_config(cfg)) if session is None else session
         self._publishers: dict[str, TopicPublisher] = {}
         self._raw_publishers: dict[str, zenoh.Publisher] = {}
         self._subs: list[zenoh.Subscriber] = []
@@ -328,7 +332,8 @@ class Bus:
             p.undeclare()
         for rp in self._raw_publishers.values():
             rp.undeclare()
-        self.session.close()
+        if self._own_session:
+            self.session.close()
 
 
 def query_json(

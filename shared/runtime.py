@@ -33,6 +33,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Generic, Literal, TypeVar
@@ -176,10 +177,14 @@ class Runner:
         bus_cfg: BusConfig,
         runtime: RuntimeConfig,
         bus_setup: Callable[[Bus], None] | None = None,
+        bus: Bus | None = None,
+        lock: AbstractContextManager[Any] | None = None,
     ) -> None:
+        # ``bus`` and ``lock``: given by a process group (shared/group.py), whose services share
+        # one session, in-memory links and one lock; by default this runner's own.
         self.cls = service_cls
         self.runtime = runtime
-        self.bus = Bus(bus_cfg, service_cls.NAME)
+        self.bus = Bus(bus_cfg, service_cls.NAME) if bus is None else bus
         if bus_setup is not None:
             bus_setup(self.bus)
         self.out = Outputs(self.bus, service_cls.OUTPUTS)
@@ -215,7 +220,7 @@ class Runner:
         # Messages are handled on Zenoh's receive thread as they arrive (Bus.subscribe_direct);
         # the main thread runs the realtime timers. The lock keeps the two from interleaving
         # inside the service. Everything above is set before the first message can arrive.
-        self._lock = threading.Lock()
+        self._lock: AbstractContextManager[Any] = threading.Lock() if lock is None else lock
         subs = [(TOPICS[n].key(prefix, vehicle), n) for n in service_cls.INPUTS]
         if not self._tick_from_dones:
             subs.append((TOPICS["tick"].key(prefix, vehicle), _TICK_TAG))

@@ -45,6 +45,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="where the run's router listens (default tcp/127.0.0.1:<free port>), e.g. "
         "tcp/<this host's lab address>:7447 for devices on a lab network",
     )
+    p.add_argument(
+        "--group",
+        action="append",
+        metavar="NAME,NAME[,...]|all",
+        help="run these services in one process, linked in memory (repeatable; `all` for one "
+        "process; default: the scenario's `processes` section, else one process per service). "
+        "The series is the same; monitor, record, check and --external keep working",
+    )
     p.set_defaults(func=run)
 
 
@@ -71,6 +79,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a command-line override out of range (__post_init__)
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
+    groups = None
+    if args.group:
+        from hil.scenario import normalize_groups
+
+        try:
+            groups = normalize_groups([g.split(",") for g in args.group])
+        except ValueError as exc:
+            print(f"hil run: --group: {exc}", file=sys.stderr)
+            return 2
     out = args.out or default_out(sc.name)
     try:
         doc = execute(
@@ -81,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             wait_s=args.wait,
             record=args.record,
             listen=tuple(args.listen),
+            groups=groups,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)

@@ -1,0 +1,326 @@
+"""Process groups: several services in one process, linked in memory (``hil run --group``).
+
+The services of a group are the same :class:`~shared.runtime.Service` classes run by the same
+:class:`~shared.runtime.Runner` (same decoding, validation, fault layer and lockstep rules) as
+in their own processes; what changes is the bus under them (anchors: ROS 2 component
+containers with intra-process communication, dora's operators sharing one runtime):
+
+* one Zenoh session for the whole process (:class:`Group`), on which each member declares its
+  liveliness token, its status queryable, its fault control and its publishers, so tools,
+  the recorder, the launcher and the services of other processes see every member as before;
+* :class:`GroupBus`, a :class:`~shared.bus.Bus` whose publishers also hand every payload to
+  the members that read its key (:class:`LocalLinks`). A member subscribes through Zenoh
+  only to keys produced outside the group; a key produced inside is never subscribed through
+  Zenoh in this session, so nothing arrives twice. Every payload is still put on Zenoh, which
+  sends it only where someone outside subscribes (the harness's recorder and clock,
+  ``hil monitor``/``record``/``check``, the services of other processes);
+* one lock for the group (:class:`GroupLock`): a member steps, takes in a message, or runs
+  its realtime timer only while it holds the lock, and the payloads its step publishes to
+  other members are delivered when the outermost holder is about to release it, one after
+  the other in publishing order. No member is re-entered in the middle of its own step, and
+  no delivery is nested inside another, so a message is handled exactly as it would be on
+  arrival in a process of its own: in lockstep the Done put-count rule then gives the same
+  inputs to every step, and the series is bit-identical to the all-separate layout.
+
+``services/group.py`` is the entry point (``python -m services.group NAME=CONFIG ...``); the
+launcher starts it for each group of ``hil run --group`` or the scenario's ``processes``.
+
+Security hook (``--secure``): a group is one Zenoh session, so it must hold the union of
+its members' permissions; :func:`member_keys` lists, per member, what it puts and reads,
+from which the union is built.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from shared.bus import Bus, BusConfig, TopicPublisher, zenoh_config
+from shared.config import ConfigError, from_mapping, load_yaml
+from shared.protocol import TOPICS, Topic, done_key
+from shared.runtime import RuntimeConfig, Service
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[str, bytes], None]
+
+
+class LocalLinks:
+    """Who in the group reads which key, and the queue of payloads not yet handed to them.
+
+    Parameters
+    ----------
+    produced : iterable of str
+        Every key a member publishes (its output topics and its done key): those keys are
+        read in memory by the other members.
+    """
+
+    def __init__(self, produced: Iterable[str]) -> None:
+        self.produced = frozenset(produced)
+        self.readers: dict[str, list[tuple[str, Handler]]] = {}
+        self._queue: deque[tuple[Handler, str, bytes]] = deque()
+        self.delivered = 0
+
+    def add_reader(self, key: str, tag: str, handler: Handler) -> None:
+        self.readers.setdefault(key, []).append((tag, handler))
+
+    def send(self, key: str, payload: bytes) -> None:
+        """Queue ``payload`` for every member reading ``key`` (called under the group lock)."""
+        for tag, handler in self.readers.get(key, ()):
+            self._queue.append((handler, tag, payload))
+
+    def drain(self) -> None:
+        """Hand every queued payload to its reader, in order (the caller holds the lock)."""
+        queue = self._queue
+        while queue:
+            handler, tag, payload = queue.popleft()
+            self.delivered += 1
+            handler(tag, payload)  # Runner._deliver: catches its own exceptions
+
+
+class GroupLock:
+    """The group's one lock (reentrant): on the outermost release it first drains the links,
+    so payloads published inside a step reach their readers after that step, not within it."""
+
+    def __init__(self, links: LocalLinks) -> None:
+        self._lock = threading.RLock()
+        self._depth = 0
+        self._links = links
+
+    def __enter__(self) -> GroupLock:
+        self._lock.acquire()
+        self._depth += 1
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            if self._depth == 1:
+                self._links.drain()  # each delivery takes this lock again (depth 2): no drain
+        finally:
+            self._depth -= 1
+            self._lock.release()
+
+
+class _GroupPublisher(TopicPublisher):
+    """A topic publisher that also hands each payload to the group's readers of its key."""
+
+    def __init__(self, bus: GroupBus, topic: Topic) -> None:
+        super().__init__(bus, topic)
+        self._links = bus.links
+
+    def put_raw(self, payload: bytes) -> None:
+        super().put_raw(payload)
+        self._links.send(self.key, payload)
+
+
+class GroupBus(Bus):
+    """A member's bus in a group: the group's session, in-memory links for keys produced in
+    the group (see the module docstring), Zenoh for everything else."""
+
+    def __init__(self, cfg: BusConfig, name: str, group: Group) -> None:
+        super().__init__(cfg, name, session=group.session)
+        self.links = group.links
+
+    def publisher(self, topic: Topic) -> TopicPublisher:
+        pub = self._publishers.get(topic.name)
+        if pub is None:
+            pub = self._publishers[topic.name] = _GroupPublisher(self, topic)
+        return pub
+
+    def put_key(self, key: str, payload: bytes) -> None:
+        super().put_key(key, payload)
+        self.links.send(key, payload)
+
+    def subscribe_direct(self, key: str, tag: str, handler: Handler) -> None:
+        if key in self.links.produced:
+            self.links.add_reader(key, tag, handler)
+        else:
+            super().subscribe_direct(key, tag, handler)
+
+
+def member_keys(
+    classes: Sequence[type[Service[Any]]], prefix: str, vehicle: str
+) -> dict[str, dict[str, list[str]]]:
+    """Per member, the keys it puts (outputs, done) and reads (inputs, upstream dones): what
+    a group's session must be allowed, as the union over its members (``--secure``)."""
+    out: dict[str, dict[str, list[str]]] = {}
+    for cls in classes:
+        puts = [TOPICS[n].key(prefix, vehicle) for n in cls.OUTPUTS]
+        puts.append(done_key(prefix, vehicle, cls.NAME))
+        reads = [TOPICS[n].key(prefix, vehicle) for n in cls.INPUTS]
+        reads += [done_key(prefix, vehicle, s) for s in (*cls.SAME_TICK, *cls.PREV_TICK)]
+        out[cls.NAME] = {"put": puts, "read": reads}
+    return out
+
+
+class Group:
+    """One process's session, links and lock, shared by the members' :class:`GroupBus`."""
+
+    def __init__(self, cfg: BusConfig, classes: Sequence[type[Service[Any]]]) -> None:
+        self.check_names(classes)
+        keys = member_keys(classes, cfg.prefix, cfg.vehicle)
+        self.links = LocalLinks(k for v in keys.values() for k in v["put"])
+        self.lock = GroupLock(self.links)
+        self.session = zenoh.open(zenoh_config(cfg))
+
+    @staticmethod
+    def check_names(classes: Sequence[type[Service[Any]]]) -> None:
+        names = [c.NAME for c in classes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"a service appears twice in the group {', '.join(names)}")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@dataclass(frozen=True)
+class MemberConfig:
+    """One member's configuration, read from the file the launcher wrote for it."""
+
+    cls: type[Service[Any]]
+    service: Any
+    bus: BusConfig
+    runtime: RuntimeConfig
+    faults: Mapping[str, Any] | None
+
+
+def load_member(cls: type[Service[Any]], path: Path) -> MemberConfig:
+    """Read a service config file (sections ``service``, ``bus``, ``runtime``, ``faults``),
+    as ``python -m services.<name> --config`` does.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the dotted key and the reason.
+    """
+    where = str(path)
+    data = dict(load_yaml(path))
+    unknown = set(data) - {"service", "bus", "runtime", "faults"}
+    if unknown:
+        raise ConfigError(where, ", ".join(sorted(unknown)), "unknown section")
+    return MemberConfig(
+        cls=cls,
+        service=from_mapping(cls.CONFIG, data.get("service") or {}, where, "service"),
+        bus=from_mapping(BusConfig, data.get("bus") or {}, where, "bus"),
+        runtime=from_mapping(RuntimeConfig, data.get("runtime") or {}, where, "runtime"),
+        faults=data.get("faults") or None,
+    )
+
+
+def _parse_members(argv: Sequence[str]) -> list[tuple[str, Path]]:
+    out = []
+    for item in argv:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"{item!r}: expected NAME=CONFIG, e.g. localizer=localizer.json")
+        out.append((name, Path(path)))
+    return out
+
+
+def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -> int:
+    """Entry point of ``python -m services.group NAME=CONFIG ...``: run the named services in
+    this process (see the module docstring) until SIGTERM/SIGINT.
+
+    The caller blocks SIGTERM and SIGINT before numpy and Zenoh start their threads."""
+    import signal
+    import sys
+
+    from shared.runtime import Runner, _die_with_parent
+
+    usage = "usage: python -m services.group NAME=CONFIG [NAME=CONFIG ...]"
+    if not argv or argv[0] in ("-h", "--help"):
+        print(
+            usage + "\n\nRun several services in one process, linked in memory "
+            "(normally started by `hil run --group`).",
+            file=sys.stderr,
+        )
+        return 0 if argv else 2
+    try:
+        pairs = _parse_members(argv)
+        unknown = [n for n, _ in pairs if n not in classes]
+        if unknown:
+            raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(classes)}")
+        members = [load_member(classes[n], p) for n, p in pairs]
+        bus_cfgs = {m.bus for m in members}
+        if len(bus_cfgs) != 1:
+            raise ValueError("the members' bus sections differ: a group has one session")
+        Group.check_names([m.cls for m in members])
+    except (ValueError, ConfigError, OSError) as exc:
+        print(f"group: configuration error: {exc}", file=sys.stderr)
+        return 2
+    label = "+".join(n for n, _ in pairs)
+    _die_with_parent()
+    sys.setswitchinterval(0.0005)  # as service_main: Zenoh's thread needs the GIL promptly
+    logging.basicConfig(
+        level=members[0].runtime.log_level,
+        format=f"%(asctime)s {label} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    bus_cfg = members[0].bus
+    runners: list[Runner] = []
+    group: Group | None = None
+    try:
+        group = Group(bus_cfg, [m.cls for m in members])
+        for m in members:
+            gbus = GroupBus(bus_cfg, m.cls.NAME, group)
+            if m.faults:
+                from shared.faults import install_faults
+
+                install_faults(gbus, m.faults, m.runtime)
+            runners.append(Runner(m.cls, m.service, bus_cfg, m.runtime, bus=gbus, lock=group.lock))
+    except Exception as exc:
+        print(f"group {label}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        for r in runners:
+            r.close()
+        if group is not None:
+            group.close()
+        return 1
+    stop = threading.Event()
+
+    def wait_signal() -> None:
+        signal.sigwait({signal.SIGTERM, signal.SIGINT})
+        stop.set()
+
+    threading.Thread(target=wait_signal, daemon=True, name="signals").start()
+    threads = [threading.Thread(target=r.run, name=r.cls.NAME, daemon=True) for r in runners]
+    for th in threads:
+        th.start()
+    try:
+        while not stop.wait(0.2) and all(th.is_alive() for th in threads):
+            pass
+    finally:
+        for r in runners:
+            r.stop.set()
+        for th in threads:
+            th.join(timeout=5.0)
+        for r in runners:
+            r.close()
+        group.close()
+    log.info("group %s stopped (%d messages handed over in memory)", label, group.links.delivered)
+    return 0
+
+
+__all__ = [
+    "Group",
+    "GroupBus",
+    "GroupLock",
+    "LocalLinks",
+    "MemberConfig",
+    "group_main",
+    "load_member",
+    "member_keys",
+]
