@@ -164,6 +164,7 @@ def execute(
     record: Path | None = None,
     listen: tuple[str, ...] = (),
     groups: tuple[tuple[str, ...], ...] | None = None,
+    prefix: str | None = None,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/record.py)."""
@@ -176,6 +177,8 @@ def execute(
         wait_external_s=wait_s,
         groups=groups,
     )
+    if prefix:
+        opts = replace(opts, prefix=prefix)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}

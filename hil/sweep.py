@@ -5,7 +5,8 @@ KEY is a dotted path into the scenario mapping, e.g. ``faults.topics.buffer.drop
 ``faults.topics.fix.latency_ms`` (missing sections are created: the fault schema is in
 ``docs/faults.md``); ``--set`` may be repeated (the grid is their product; the plot's x axis is
 the first one). Each grid point is one full `hil run` in its own process (7 processes: the
-launcher and its six services), ``--jobs`` of them at a time. Writes::
+launcher and its six services; fewer with ``--group``), ``--jobs`` of them at a time, each on
+its own router and key prefix. Writes::
 
     OUT/sweep.csv      one row per run: the swept values, controller, seed, status, metrics
     OUT/summary.csv    per (values, controller): mean, sd, min, max over the seeds
@@ -180,18 +181,37 @@ def build_grid(
 
 
 class _Runner:
-    """Runs points as `hil run` subprocesses, ``jobs`` at a time; Ctrl-C stops them cleanly."""
+    """Runs points as `hil run` subprocesses, ``jobs`` at a time; Ctrl-C stops them cleanly.
 
-    def __init__(self, out: Path, jobs: int, progress: bool) -> None:
+    Each run has its own embedded router (on a free port) and its own key prefix
+    (``sweep<index>``), so runs at the same time cannot hear each other; the series do not
+    depend on the prefix, so the results are those of ``--jobs 1``. The runs are quiet; this
+    prints one line per finished run with what is running and what is left."""
+
+    def __init__(
+        self, out: Path, jobs: int, progress: bool, run_args: Sequence[str] = ()
+    ) -> None:
         self.out = out
         self.jobs = jobs
         self.progress = progress
+        self.run_args = tuple(run_args)
         self.procs: set[subprocess.Popen[bytes]] = set()
         self.lock = threading.Lock()
         self.stopping = False
         self.done = 0
+        self.running = 0
+        self.t0 = time.monotonic()
 
-    def run_point(self, p: Point, total: int) -> dict[str, Any]:
+    def run_point(self, p: Point, total: int, index: int = 0) -> dict[str, Any]:
+        with self.lock:
+            self.running += 1
+        try:
+            return self._run_point(p, total, index)
+        finally:
+            with self.lock:
+                self.running -= 1
+
+    def _run_point(self, p: Point, total: int, index: int) -> dict[str, Any]:
         run_dir = self.out / "runs" / p.label
         point_file = self.out / "points" / f"{p.label}.json"
         mapping = to_mapping(p.scenario)
@@ -203,7 +223,7 @@ class _Runner:
             reused = True
             status = "ok"
         else:
-            status = self._launch(point_file, run_dir)
+            status = self._launch(point_file, run_dir, f"sweep{index}")
         doc: dict[str, Any] = {}
         if status == "ok":
             try:
@@ -214,18 +234,24 @@ class _Runner:
             self.done += 1
             if self.progress:
                 what = "reused" if reused else f"{time.monotonic() - t0:.1f} s"
+                elapsed = time.monotonic() - self.t0
+                left = total - self.done
+                eta = f", ~{elapsed / self.done * left:.0f} s left" if left else ""
                 print(
-                    f"  [{self.done}/{total}] {p.label}: {status} ({what})",
+                    f"  [{self.done}/{total}] {p.label}: {status} ({what}); "
+                    f"{self.running - 1} running, {left - self.running + 1} waiting, "
+                    f"{elapsed:.0f} s{eta}",
                     file=sys.stderr,
                     flush=True,
                 )
         return {"point": p, "status": status, "metrics": doc, "dir": str(run_dir)}
 
-    def _launch(self, point_file: Path, run_dir: Path) -> str:
+    def _launch(self, point_file: Path, run_dir: Path, prefix: str) -> str:
         if self.stopping:
             return "not run (interrupted)"
         run_dir.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "hil", "run", str(point_file), "--out", str(run_dir)]
+        cmd += ["--prefix", prefix, *self.run_args]
         with open(run_dir / "hil.log", "wb") as log:
             proc = subprocess.Popen(
                 [*cmd, "--quiet"],
@@ -443,18 +469,20 @@ def sweep(
     jobs: int = 1,
     metrics: Sequence[str] = DEFAULT_METRICS,
     progress: bool = True,
+    run_args: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
-    """Run the grid and write the tables and the plot (see the module docstring)."""
+    """Run the grid and write the tables and the plot (see the module docstring).
+    ``run_args``: extra `hil run` options for every run (e.g. ``--group all``)."""
     points = build_grid(base, sets, controllers, seeds, duration_s)
     (out / "points").mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    runner = _Runner(out, jobs, progress)
+    runner = _Runner(out, jobs, progress, run_args)
     t0 = time.monotonic()
     if progress:
         print(f"sweep: {len(points)} runs, {jobs} at a time, into {out}/", file=sys.stderr)
     pool = ThreadPoolExecutor(max_workers=jobs)
     try:
-        futures = [pool.submit(runner.run_point, p, len(points)) for p in points]
+        futures = [pool.submit(runner.run_point, p, len(points), i) for i, p in enumerate(points)]
         results = [f.result() for f in futures]
     except KeyboardInterrupt:
         runner.interrupt()
@@ -472,6 +500,7 @@ def sweep(
         "seeds": list(seeds),
         "duration_s": duration_s if duration_s is not None else base.duration_s,
         "jobs": jobs,
+        "run_args": list(run_args),
         "runs": len(points),
         "failed": sum(r["status"] != "ok" for r in results),
         "wall_s": wall,

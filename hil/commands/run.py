@@ -46,6 +46,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "tcp/<this host's lab address>:7447 for devices on a lab network",
     )
     p.add_argument(
+        "--prefix",
+        metavar="NAME",
+        help="first chunk of every key of the run (default hil); runs at the same time on one "
+        "network need different prefixes (hil sweep --jobs gives each its own)",
+    )
+    p.add_argument(
         "--group",
         action="append",
         metavar="NAME,NAME[,...]|all",
@@ -79,6 +85,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a command-line override out of range (__post_init__)
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
+    if args.prefix is not None and (not args.prefix or "/" in args.prefix):
+        print(f"hil run: --prefix {args.prefix!r}: one key chunk, no '/'", file=sys.stderr)
+        return 2
     groups = None
     if args.group:
         from hil.scenario import normalize_groups
@@ -99,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             record=args.record,
             listen=tuple(args.listen),
             groups=groups,
+            prefix=args.prefix,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -38,9 +39,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--jobs",
         type=int,
-        default=1,
-        help="runs at a time (default 1; each run is 7 processes, so more than the cores "
-        "only adds contention: see docs/faults.md)",
+        default=os.cpu_count() or 1,
+        help="runs at a time, each on its own router and key prefix (default: the CPU count, "
+        f"{os.cpu_count() or 1} here); the results are those of --jobs 1",
+    )
+    p.add_argument(
+        "--group",
+        action="append",
+        metavar="NAME,NAME[,...]|all",
+        help="process groups for every run, as `hil run --group` (repeatable)",
     )
     p.add_argument(
         "--metrics",
@@ -69,6 +76,13 @@ def run(args: argparse.Namespace) -> int:
         metrics = [m for m in metrics if m]
         out = args.out or Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
         build_grid(base, sets, laws, [seed0], args.duration)  # validate before anything runs
+        run_args: list[str] = []
+        if args.group:
+            from hil.scenario import normalize_groups
+
+            normalize_groups([g.split(",") for g in args.group])  # refuse bad names now
+            for g in args.group:
+                run_args += ["--group", g]
     except (ValueError, ConfigError) as exc:
         print(f"hil sweep: {exc}", file=sys.stderr)
         return 2
@@ -83,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             jobs=args.jobs,
             metrics=metrics,
             progress=not args.quiet,
+            run_args=run_args,
         )
     except KeyboardInterrupt:
         print("hil sweep: interrupted; every run has been stopped", file=sys.stderr)
