@@ -27,12 +27,22 @@ the numbers reached):
   the fix was invalid, are counted apart in ``e2e_detail``); ``deadline_miss_frac_bare``: the
   same for the bare chain; ``e2e_detail.stages_ms``: the chain cut at the localizer's and the
   controller's own trace points (three hops, two computations);
+* per process layout (:data:`LAYOUTS`: ``separate``, ``grouped`` = acquisition + localizer +
+  controller in one process, ``all`` = one process; ``hil run --group``), PD: the lockstep rtf
+  (``rtf_lockstep_grouped``, ``rtf_lockstep_all``; ``rtf_lockstep_pd`` is ``separate``) and
+  the realtime sense-to-actuate p50/p99 (``e2e_ms_p50_grouped``, ``e2e_ms_p99_all``, ...), in
+  ``layouts`` with the number of processes; the ratios ``group_all_over_inproc`` (lockstep wall
+  of ``all`` over the in-process run), ``e2e_over_bare`` and ``e2e_grouped_over_bare``
+  (realtime e2e median of ``separate`` / ``grouped`` over the bare chain's);
+* ``sweep_sim_s_per_wall_s_jobs1`` / ``_jobs2``: `hil sweep` throughput, simulated seconds per
+  wall second of the whole sweep (start-up, shut-down and plots included), 4 runs of 30 s, and
+  ``sweep_jobs2_speedup``, their ratio;
 * ``platform``: the machine's own scheduling noise with no Zenoh and no project code (a process
   sleeping 1 ms in a loop: gaps over 5 ms per second, longest gap), which bounds every p99 and
   deadline figure above.
 
 ``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
-lockstep runs, 200 hops, 5 s realtime) for a smoke test. Benchmarks print numbers: nothing
+lockstep runs, 200 hops, 5 s realtime, a sweep of 2 runs of 3 s) for a smoke test. Benchmarks print numbers: nothing
 here asserts a time.
 """
 
@@ -76,8 +86,28 @@ KEYS = (
     "deadline_miss_frac_mpc",
     "cpu_s_per_sim_s",
     "cpu_s_per_sim_s_mpc",
+    "rtf_lockstep_grouped",
+    "rtf_lockstep_all",
+    "group_all_over_inproc",
+    "e2e_over_bare",
+    "e2e_ms_p50_grouped",
+    "e2e_ms_p99_grouped",
+    "e2e_grouped_over_bare",
+    "e2e_ms_p50_all",
+    "e2e_ms_p99_all",
+    "sweep_sim_s_per_wall_s_jobs1",
+    "sweep_sim_s_per_wall_s_jobs2",
+    "sweep_jobs2_speedup",
 )
-"""Every key of ``hil bench --json`` that the issue asks for (others give context)."""
+"""Every key of ``hil bench --json`` that the issues ask for (others give context)."""
+
+LAYOUTS: dict[str, tuple[tuple[str, ...], ...]] = {
+    "separate": (),
+    "grouped": (("acquisition", "localizer", "controller"),),
+    "all": (SERVICES,),
+}
+"""Process layouts measured (``hil run --group``): one process per service; the onboard
+chain acquisition + localizer + controller in one; all six in one."""
 
 CONTEXT_KEYS = (
     "deadline_miss_frac_bare",
@@ -112,7 +142,9 @@ def _scenario(
     return apply_cli(load_scenario("nominal"), law, clock, None, duration_s)
 
 
-def _run(sc: Scenario, out: Path, trace: bool = False) -> tuple[RunRecord, float]:
+def _run(
+    sc: Scenario, out: Path, trace: bool = False, groups: tuple[tuple[str, ...], ...] = ()
+) -> tuple[RunRecord, float]:
     """One multi-process run; returns its record and the launcher's CPU seconds during it."""
     cpu: dict[str, float] = {}
 
@@ -120,7 +152,8 @@ def _run(sc: Scenario, out: Path, trace: bool = False) -> tuple[RunRecord, float
         cpu["t0"] = time.process_time()
 
     env = {"HIL_TRACE": "1"} if trace else {}
-    rec = run_scenario(sc, RunOptions(out_dir=out, progress=False, service_env=env, on_ready=ready))
+    opts = RunOptions(out_dir=out, progress=False, service_env=env, on_ready=ready, groups=groups)
+    rec = run_scenario(sc, opts)
     return rec, time.process_time() - cpu.get("t0", time.process_time())
 
 
@@ -335,6 +368,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     _progress(progress, f"in-process reference, {lockstep_s:g} s PD ...")
     ref = run_inproc(_scenario("pd", "lockstep", lockstep_s))
     doc["inproc_wall_s"] = ref.wall_s
+    doc["sim_s_inproc"] = ref.sim_s
     doc["inproc_cpu_us_per_tick"] = {k: round(v / ref.ticks * 1e6, 1) for k, v in ref.cpu_s.items()}
 
     laws: tuple[Literal["pd", "mpc"], ...] = ("pd", "mpc")
@@ -420,14 +454,112 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
                 n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
             },
         }
+    _measure_layouts(doc, lockstep_s, realtime_s, out_dir, progress)
+    _measure_sweep(doc, 3.0 if quick else 30.0, (1,) if quick else (1, 2), out_dir, progress)
     doc["machine"]["loadavg_end"] = list(os.getloadavg())
     return doc
+
+
+def _ratio(a: Any, b: Any) -> float | None:
+    return float(a) / float(b) if a is not None and b else None
+
+
+def _measure_layouts(
+    doc: dict[str, Any], lockstep_s: float, realtime_s: float, out_dir: Path, progress: bool
+) -> None:
+    """Lockstep rtf and realtime sense-to-actuate latency (PD) per process layout, beside
+    the in-process run and the bare chain of the same session (already in ``doc``)."""
+    layouts: dict[str, dict[str, Any]] = {
+        "separate": {
+            "rtf_lockstep": doc.get("rtf_lockstep_pd"),
+            "wall_lockstep_s": doc.get("wall_lockstep_pd_s"),
+            "e2e_ms_p50": doc.get("e2e_ms_p50"),
+            "e2e_ms_p99": doc.get("e2e_ms_p99"),
+            "deadline_miss_frac": doc.get("deadline_miss_frac"),
+            "processes": len(SERVICES),
+        }
+    }
+    for name, groups in LAYOUTS.items():
+        if name == "separate":
+            continue
+        _progress(progress, f"lockstep pd, {lockstep_s:g} s, layout {name} ...")
+        rec, launcher_cpu = _run(
+            _scenario("pd", "lockstep", lockstep_s), out_dir / f"lockstep-{name}", groups=groups
+        )
+        _progress(progress, f"realtime pd, {realtime_s:g} s, layout {name} ...")
+        rt, _ = _run(
+            _scenario("pd", "realtime", realtime_s),
+            out_dir / f"realtime-{name}",
+            trace=True,
+            groups=groups,
+        )
+        acq, plant = rt.statuses.get("acquisition", {}), rt.statuses.get("plant", {})
+        e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
+        periods = e2e["periods"]
+        layouts[name] = {
+            "rtf_lockstep": rec.sim_s / rec.wall_s,
+            "wall_lockstep_s": rec.wall_s,
+            "e2e_ms_p50": _pct(e2e["e2e_s"], 50, 1e3),
+            "e2e_ms_p99": _pct(e2e["e2e_s"], 99, 1e3),
+            "deadline_miss_frac": e2e["late"] / periods if periods else None,
+            "processes": len(SERVICES) - sum(len(g) - 1 for g in groups),
+            "cpu_s_per_sim_s": _cpu_per_sim_s(rec, launcher_cpu),
+        }
+    doc["layouts"] = layouts
+    for name in ("grouped", "all"):
+        doc[f"rtf_lockstep_{name}"] = layouts[name]["rtf_lockstep"]
+        doc[f"e2e_ms_p50_{name}"] = layouts[name]["e2e_ms_p50"]
+        doc[f"e2e_ms_p99_{name}"] = layouts[name]["e2e_ms_p99"]
+    bare = doc.get("e2e_bare_ms_p50")
+    doc["group_all_over_inproc"] = _ratio(layouts["all"]["wall_lockstep_s"], doc["inproc_wall_s"])
+    doc["e2e_over_bare"] = _ratio(doc.get("e2e_ms_p50"), bare)
+    doc["e2e_grouped_over_bare"] = _ratio(layouts["grouped"]["e2e_ms_p50"], bare)
+    doc["e2e_all_over_bare"] = _ratio(layouts["all"]["e2e_ms_p50"], bare)
+
+
+def _measure_sweep(
+    doc: dict[str, Any], duration_s: float, seeds: tuple[int, ...], out_dir: Path, progress: bool
+) -> None:
+    """`hil sweep` throughput (simulated seconds per wall second, start-up, shut-down and
+    plots included) of two fault levels x ``seeds``, with --jobs 1 and --jobs 2."""
+    from hil.sweep import sweep
+
+    base = load_scenario("nominal")
+    sets = [("faults.topics.buffer.drop_p", [0.0, 0.3])]
+    runs = 2 * len(seeds)
+    res: dict[str, Any] = {"runs": runs, "duration_s": duration_s}
+    for jobs in (1, 2):
+        _progress(progress, f"hil sweep, {runs} runs of {duration_s:g} s, --jobs {jobs} ...")
+        t0 = time.monotonic()
+        results = sweep(
+            base,
+            sets,
+            out_dir / f"sweep-jobs{jobs}",
+            seeds=seeds,
+            duration_s=duration_s,
+            jobs=jobs,
+            progress=False,
+        )
+        wall = time.monotonic() - t0
+        res[f"jobs{jobs}"] = {
+            "wall_s": wall,
+            "failed": sum(r["status"] != "ok" for r in results),
+        }
+        doc[f"sweep_sim_s_per_wall_s_jobs{jobs}"] = len(results) * duration_s / wall
+    doc["sweep"] = res
+    doc["sweep_jobs2_speedup"] = _ratio(
+        doc["sweep_sim_s_per_wall_s_jobs2"], doc["sweep_sim_s_per_wall_s_jobs1"]
+    )
 
 
 TARGETS: dict[str, tuple[str, Any]] = {
     "rtf_lockstep_pd": (">=", 50.0),
     "rtf_lockstep_mpc": (">=", 30.0),
     "overhead_ratio": ("<=", 2.0),
+    "group_all_over_inproc": ("<=", 1.25),
+    "e2e_over_bare": ("<=", 1.5),
+    "e2e_grouped_over_bare": ("<=", 1.25),
+    "sweep_jobs2_speedup": (">=", 1.4),
     "e2e_ms_p99": ("<=", 5.0),
     "e2e_ms_p99_mpc": ("<=", 5.0),
     "deadline_miss_frac": ("<=", 0.0),
@@ -442,6 +574,10 @@ def _targets(doc: dict[str, Any]) -> dict[str, tuple[str, float]]:
     if doc.get("e2e_bare_ms_p50"):
         out["e2e_ms_p50"] = ("<=", 1.25 * doc["e2e_bare_ms_p50"])
     return out
+
+
+def _f(v: Any, unit: str = "") -> str:
+    return "-" if v is None else f"{v:.3g}{unit}"
 
 
 def _stage_label(a: str, b: str) -> str:
@@ -460,6 +596,8 @@ def table(doc: dict[str, Any]) -> str:
         if isinstance(v, dict):
             continue
         unit = next((u for k, u in units.items() if k in key), "")
+        if key.startswith("sweep_"):  # simulated s per wall s, a ratio
+            unit = ""
         val = "-" if v is None else f"{v:.4g}{unit}"
         tgt, met = "", ""
         if key in targets and v is not None:
@@ -483,6 +621,23 @@ def table(doc: dict[str, Any]) -> str:
             f"  platform (no Zenoh): {plat['stalls_over_5ms_per_s']:.1f} stalls > 5 ms per s, "
             f"longest {plat['stall_ms_max']:.1f} ms"
         )
+    layouts = doc.get("layouts") or {}
+    if layouts:
+        lines.append(
+            f"  {'layout (PD)':<12} {'processes':>9} {'lockstep rtf':>12} {'wall':>8} "
+            f"{'e2e p50':>9} {'e2e p99':>9}"
+        )
+        for name, lay in layouts.items():
+            lines.append(
+                f"  {name:<12} {lay['processes']:>9} {_f(lay['rtf_lockstep']):>12} "
+                f"{_f(lay['wall_lockstep_s'], ' s'):>8} {_f(lay['e2e_ms_p50'], ' ms'):>9} "
+                f"{_f(lay['e2e_ms_p99'], ' ms'):>9}"
+            )
+        inproc = doc.get("inproc_wall_s")
+        rtf_inproc = _ratio(doc.get("sim_s_inproc"), inproc)
+        lines.append(f"  {'in-process':<12} {1:>9} {_f(rtf_inproc):>12} {_f(inproc, ' s'):>8}")
+        e2e_bare = _f(doc.get("e2e_bare_ms_p50"), " ms"), _f(doc.get("e2e_bare_ms_p99"), " ms")
+        lines.append(f"  {'bare chain':<12} {4:>9} {'':>21} {e2e_bare[0]:>9} {e2e_bare[1]:>9}")
     for key in ("cpu_s_per_sim_s", "cpu_s_per_sim_s_mpc"):
         cpu = doc.get(key) or {}
         lines.append(
