@@ -42,8 +42,8 @@ the numbers reached):
   deadline figure above.
 
 ``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
-lockstep runs, 200 hops, 5 s realtime, a sweep of 2 runs of 3 s) for a smoke test. Benchmarks print numbers: nothing
-here asserts a time.
+lockstep runs, 200 hops, 5 s realtime, a sweep of 2 runs of 3 s) for a smoke test.
+Benchmarks print numbers: nothing here asserts a time.
 """
 
 from __future__ import annotations

@@ -20,3 +20,5 @@ acquisition:
     snr_db: 30.0
 controller:
   law: pd
+# processes:             # default: one process per service; `hil run --group` overrides
+#   groups: [[acquisition, localizer, controller]]   # or [[all]]: one process, same series
