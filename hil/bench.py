@@ -496,6 +496,15 @@ def _measure_layouts(
         acq, plant = rt.statuses.get("acquisition", {}), rt.statuses.get("plant", {})
         e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
         periods = e2e["periods"]
+        loc, ctrl = rt.statuses.get("localizer", {}), rt.statuses.get("controller", {})
+        points = {
+            "acq_pub": acq.get("trace_pub", []),
+            "loc_rx": loc.get("trace_rx", []),
+            "loc_pub": loc.get("trace_pub", []),
+            "ctrl_rx": ctrl.get("trace_rx", []),
+            "ctrl_pub": ctrl.get("trace_pub", []),
+            "plant_rx": plant.get("trace_rx", []),
+        }
         layouts[name] = {
             "rtf_lockstep": rec.sim_s / rec.wall_s,
             "wall_lockstep_s": rec.wall_s,
@@ -504,6 +513,7 @@ def _measure_layouts(
             "deadline_miss_frac": e2e["late"] / periods if periods else None,
             "processes": len(SERVICES) - sum(len(g) - 1 for g in groups),
             "cpu_s_per_sim_s": _cpu_per_sim_s(rec, launcher_cpu),
+            "stages_ms": e2e_stages(points, WARMUP_S),
         }
     doc["layouts"] = layouts
     for name in ("grouped", "all"):
@@ -610,9 +620,14 @@ def table(doc: dict[str, Any]) -> str:
         v = doc.get(key)
         unit = next((u for k, u in units.items() if k in key), "")
         lines.append(f"  {key:<24} {'-' if v is None else f'{v:.4g}{unit}':>12}")
-    for sfx, law in (("", "PD"), ("_mpc", "MPC")):
-        stages = (doc.get(f"e2e_detail{sfx}") or {}).get("stages_ms") or {}
-        if stages.get("n"):
+    by_stage = [
+        (law, (doc.get(f"e2e_detail{sfx}") or {}).get("stages_ms") or {})
+        for sfx, law in (("", "PD"), ("_mpc", "MPC"))
+    ]
+    for name in ("grouped", "all"):
+        by_stage.append((f"PD {name}", (doc.get("layouts") or {}).get(name, {}).get("stages_ms")))
+    for law, stages in by_stage:
+        if stages and stages.get("n"):
             parts = [f"{_stage_label(a, b)} {stages[s]['p50_ms']:.2f}" for s, a, b in E2E_STAGES]
             lines.append(f"  e2e by stage, {law}, median ms: " + ", ".join(parts))
     plat = doc.get("platform") or {}
