@@ -116,3 +116,18 @@ def test_grouped_layouts_give_byte_identical_series(tmp_path: Path, no_orphans: 
     counts = docs["grouped"]["faults"]
     assert len(recording.by_suffix("acq/buffer")) == counts["buffer"]["put"] > 0
     assert len(recording.by_suffix("loc/fix")) == counts["fix"]["put"] > 0
+
+
+def test_run_refuses_bad_groups_and_prefix_before_starting(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from hil.cli import main
+
+    assert main(["run", "nominal", "--group", "localizer,sonar"]) == 2
+    assert "--group: unknown service sonar" in capsys.readouterr().err
+    assert main(["run", "nominal", "--group", "all", "--group", "ship,plant"]) == 2
+    assert "in more than one group" in capsys.readouterr().err
+    assert main(["run", "nominal", "--prefix", "a/b"]) == 2
+    assert "--prefix" in capsys.readouterr().err
+    assert main(["sweep", "nominal", "--set", "seed=1", "--group", "radar"]) == 2
+    assert "unknown service radar" in capsys.readouterr().err
