@@ -299,9 +299,13 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
     threads = [threading.Thread(target=r.run, name=r.cls.NAME, daemon=True) for r in runners]
     for th in threads:
         th.start()
+    died: list[str] = []
     try:
-        while not stop.wait(0.2) and all(th.is_alive() for th in threads):
-            pass
+        while not stop.wait(0.2):
+            died = [th.name for th in threads if not th.is_alive()]
+            if died:  # a member's loop ended by itself: end the process so the launcher sees it
+                log.error("group %s: %s stopped running; stopping the group", label, died)
+                break
     finally:
         for r in runners:
             r.stop.set()
@@ -311,7 +315,7 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
             r.close()
         group.close()
     log.info("group %s stopped (%d messages handed over in memory)", label, group.links.delivered)
-    return 0
+    return 1 if died else 0
 
 
 __all__ = [

@@ -131,3 +131,22 @@ def test_run_refuses_bad_groups_and_prefix_before_starting(
     assert "--prefix" in capsys.readouterr().err
     assert main(["sweep", "nominal", "--set", "seed=1", "--group", "radar"]) == 2
     assert "unknown service radar" in capsys.readouterr().err
+
+
+def test_group_entry_point_refuses_bad_arguments(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hil.launcher import SERVICE_CLASSES
+    from shared.group import group_main
+
+    assert group_main(SERVICE_CLASSES, ["localizer"]) == 2
+    assert "expected NAME=CONFIG" in capsys.readouterr().err
+    assert group_main(SERVICE_CLASSES, ["sonar=x.json"]) == 2
+    assert "unknown service sonar" in capsys.readouterr().err
+    bad = tmp_path / "localizer.json"
+    bad.write_text('{"service": {"no_such_key": 1}}', encoding="utf-8")
+    assert group_main(SERVICE_CLASSES, [f"localizer={bad}"]) == 2
+    err = capsys.readouterr().err
+    assert "localizer.json" in err and "no_such_key" in err
+    assert group_main(SERVICE_CLASSES, [f"localizer={tmp_path / 'missing.json'}"]) == 2
+    assert "missing.json" in capsys.readouterr().err
