@@ -52,6 +52,14 @@ log = logging.getLogger(__name__)
 
 Handler = Callable[[str, bytes], None]
 
+GROUP_SWITCH_INTERVAL_S = 0.005
+"""The GIL switch interval of a group process: Python's default, not the 0.5 ms of a service
+process (``service_main``). There the Zenoh thread must get the GIL promptly to take a sample
+in; in a group nearly all Python runs under the group lock, so handing the GIL to a thread
+that will only block on that lock just costs two context switches (realtime, grouped
+acquisition + localizer + controller, 15 s, two alternated pairs: sense-to-actuate median
+1.28 / 1.51 ms with 5 ms against 1.49 / 1.65 ms with 0.5 ms)."""
+
 
 class LocalLinks:
     """Who in the group reads which key, and the queue of payloads not yet handed to them.
@@ -263,7 +271,7 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
         return 2
     label = "+".join(n for n, _ in pairs)
     _die_with_parent()
-    sys.setswitchinterval(0.0005)  # as service_main: Zenoh's thread needs the GIL promptly
+    sys.setswitchinterval(GROUP_SWITCH_INTERVAL_S)
     logging.basicConfig(
         level=members[0].runtime.log_level,
         format=f"%(asctime)s {label} %(levelname)s %(message)s",
