@@ -73,6 +73,8 @@ SERVICE_CLASSES: dict[str, type[Service[Any]]] = {
         ShipModemService,
     )
 }
+SLOW_REPORT_S = 2.0
+"""Lockstep: a tick waiting this long for a service names it on the progress line."""
 RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
 
 
@@ -102,6 +104,8 @@ class RunOptions:
     # an enrolled key folder (None: an ephemeral set in out_dir/keys).
     secure: bool = False
     keys_dir: Path | None = None
+    # Process groups (`hil run --group`): None takes the scenario's `processes.groups`.
+    groups: tuple[tuple[str, ...], ...] | None = None
 
 
 @dataclass
@@ -157,6 +161,35 @@ class Launcher:
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
         self.secure: SecureSet | None = None
+        self.groups = self._check_groups()
+
+    def _check_groups(self) -> tuple[tuple[str, ...], ...]:
+        """The run's process groups (options, else scenario), checked against the rest."""
+        from hil.scenario import normalize_groups
+
+        given = self.opts.groups if self.opts.groups is not None else self.sc.processes.groups
+        try:
+            groups = normalize_groups(given)
+        except ValueError as exc:
+            raise RunError(f"process groups: {exc}") from None
+        if groups and self.opts.secure:
+            # One session per group would need one certificate with the union of its members'
+            # rights (shared.group.member_keys); until such group identities exist, refuse.
+            raise RunError(
+                "process groups cannot be used with --secure yet: each identity's certificate "
+                "grants one service's rights (docs/security.md)"
+            )
+        for g in groups:
+            ext = [n for n in g if n in self.opts.external]
+            if ext:
+                raise RunError(f"{', '.join(ext)} cannot be both external and in a group")
+            faulted = [n for n in g if self.supervisor.supervised(n)]
+            if faulted:  # killing one member would kill the whole group's process
+                raise RunError(
+                    f"{', '.join(faulted)} has service faults (kill/restart): it needs a "
+                    "process of its own, not a group"
+                )
+        return groups
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -194,6 +227,7 @@ class Launcher:
             vehicle=self.opts.vehicle,
             mode="router",
             listen=self.opts.listen,
+            lease_s=self._lease_s(),
         )
         self.bus = Bus(self._identity_bus(cfg, "harness"), "harness")
         all_locs = session_locators(self.bus.session)
@@ -290,7 +324,13 @@ class Launcher:
             mode="peer",
             connect=(locator,),
             listen=("tcp/127.0.0.1:0",),
+            lease_s=self._lease_s(),
         )
+
+    def _lease_s(self) -> float:
+        """The Zenoh link lease of the run's sessions: as long as the lockstep stall limit, so
+        that a service that is only slow keeps its links (and what is queued for it)."""
+        return min(max(self.sc.stall_timeout_s, 0.5), 3600.0)
 
     def _wait_mesh(self, timeout_s: float = 5.0) -> None:
         """Wait until every spawned service has a direct link to every other one.
@@ -314,7 +354,8 @@ class Launcher:
                 raise RunError(f"service {dead[0]} died while starting:\n{self._log_tail(name)}")
             zids = {n: s.get("zid") for n, s in st.items()}
             if len(zids) == len(names) and all(
-                {zids[o] for o in names if o != n} <= set(st[n].get("peers", ())) for n in names
+                {zids[o] for o in names if zids[o] != zids[n]} <= set(st[n].get("peers", ()))
+                for n in names
             ):
                 return
             if time.monotonic() > deadline:
@@ -340,7 +381,7 @@ class Launcher:
                 runtime,
                 to_mapping(self.sc.faults),
             )
-            if name in self.opts.external:
+            if name in self.opts.external or any(name in g for g in self.groups):
                 continue
             logf = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - owned by the child
             self.procs[name] = subprocess.Popen(
@@ -352,6 +393,32 @@ class Launcher:
                 start_new_session=True,  # Ctrl-C reaches the launcher, which stops them in order
             )
             logf.close()
+        for group in self.groups:
+            self._spawn_group(group, cfg_dir, log_dir)
+
+    def _spawn_group(self, group: tuple[str, ...], cfg_dir: Path, log_dir: Path) -> None:
+        """One process for the services of ``group`` (shared/group.py), from the config files
+        written for each; its log is logs/group-A+B.log, linked from each member's log name.
+        (Not under --secure: :meth:`_check_groups` refuses that combination.)"""
+        label = "+".join(group)
+        log_path = log_dir / f"group-{label}.log"
+        for name in group:
+            link = log_dir / f"{name}.log"
+            link.unlink(missing_ok=True)
+            link.symlink_to(log_path.name)
+        logf = open(log_path, "wb")  # noqa: SIM115 - owned by the child
+        members = [f"{n}={cfg_dir / f'{n}.json'}" for n in group]
+        proc = subprocess.Popen(
+            [self.opts.python, "-m", "services.group", *members],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=_child_env(self.opts.service_env),
+            start_new_session=True,
+        )
+        logf.close()
+        for name in group:
+            self.procs[name] = proc
 
     def _wait_alive(self) -> None:
         """Wait for every liveliness token; name what is still missing every 3 s.
@@ -434,11 +501,11 @@ class Launcher:
         assert self.bus is not None
         self._tick_pub = self.bus.publisher(TOPICS["tick"])
         dt = self.sc.dt_s
-        stall = self.sc.stall_timeout_s
         t_wall0 = time.monotonic()
         next_report = 0.0
         auto = not self.supervisor.spec.services
         seen_k, t_issue, last_check = -1, t_wall0, t_wall0
+        next_slow = SLOW_REPORT_S
         while True:
             with self._clock_lock:
                 k = self._k_issued
@@ -455,7 +522,7 @@ class Launcher:
                 continue
             now = time.monotonic()
             if k != seen_k:
-                seen_k, t_issue = k, now
+                seen_k, t_issue, next_slow = k, now, SLOW_REPORT_S
                 t_s = k * dt
                 if self.opts.progress and t_s >= next_report:
                     wall = now - t_wall0
@@ -474,17 +541,47 @@ class Launcher:
                         f"service {dead[0]} died at t = {t_s:.2f} s (tick {k}):\n"
                         f"{self._log_tail(name)}"
                     )
-                if pending and now - t_issue > stall:
-                    with self.alive_lock:
-                        gone = [s for s in pending if s not in self.alive]
-                    extra = f" ({', '.join(gone)} not alive)" if gone else ""
-                    raise RunError(
-                        f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
-                        f"{', '.join(pending)} within {stall:g} s{extra}"
-                    )
+                if pending:
+                    next_slow = self._check_pending(pending, k, now - t_issue, next_slow)
+                else:
+                    next_slow = SLOW_REPORT_S
             self._clock_evt.wait(0.05)
             self._clock_evt.clear()
         return n_ticks + 1
+
+    def _check_pending(
+        self, pending: list[str], k: int, waited_s: float, next_slow: float
+    ) -> float:
+        """Lockstep liveness: tick k has waited ``waited_s`` for ``pending``. A service that has
+        lost its liveliness token (for longer than a report period), or is silent beyond
+        ``stall_timeout_s``, stops the run; one that is alive but slow is waited for and named
+        every :data:`SLOW_REPORT_S`. Returns when to report next."""
+        t_s = k * self.sc.dt_s
+        limit = self.sc.stall_timeout_s
+        with self.alive_lock:
+            gone = [s for s in pending if s not in self.alive]
+        if waited_s > limit or (gone and waited_s > SLOW_REPORT_S):
+            extra = f" ({', '.join(gone)} not alive)" if gone else ""
+            raise RunError(
+                f"lockstep stalled at tick {k} (t = {t_s:.2f} s): no done from "
+                f"{', '.join(pending)} within {min(waited_s, limit):.3g} s{extra}"
+            )
+        if waited_s < next_slow:
+            return next_slow
+        # The slow ones have every input of tick k; the others wait on them.
+        with self._clock_lock:
+            slow = [
+                s
+                for s in pending
+                if all(self._done_tick(u) >= k for u in SERVICE_CLASSES[s].SAME_TICK)
+            ] or pending
+        behind = [s for s in pending if s not in slow]
+        self._progress(
+            f"  t = {t_s:6.2f} s: waiting for {', '.join(slow)} (alive, no done for "
+            f"{waited_s:.0f} s; the run stops after {limit:g} s)"
+            + (f"; {', '.join(behind)} waiting on it" if behind else "")
+        )
+        return next_slow + SLOW_REPORT_S
 
     def _realtime(self, epoch: float) -> int:
         assert self.bus is not None
@@ -717,6 +814,7 @@ class Launcher:
             self._spawn(locator, 0.0)
             self._progress(
                 f"started {len(self.procs)} services ({self.sc.clock} clock) on {locator}"
+                + "".join(f"; {'+'.join(g)} in one process" for g in self.groups)
                 + (
                     f"; waiting for external {', '.join(self.opts.external)}"
                     if self.opts.external

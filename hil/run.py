@@ -193,6 +193,8 @@ def execute(
     view_port: int | None = None,
     view_host: str = "127.0.0.1",
     shadow: bool = False,
+    groups: tuple[tuple[str, ...], ...] | None = None,
+    prefix: str | None = None,
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/record.py); ``secure``:
@@ -202,7 +204,15 @@ def execute(
     (hil/shadow.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
-    opts = RunOptions(out_dir=out_dir, progress=progress, external=external, wait_external_s=wait_s)
+    opts = RunOptions(
+        out_dir=out_dir,
+        progress=progress,
+        external=external,
+        wait_external_s=wait_s,
+        groups=groups,
+    )
+    if prefix:
+        opts = replace(opts, prefix=prefix)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     if secure:

@@ -45,6 +45,10 @@ class BusConfig:
 
     ``connect``/``listen`` are Zenoh locators (``tcp/127.0.0.1:7447``); ``mode`` is the Zenoh
     session mode. ``prefix`` and ``vehicle`` start every key (``prefix/vehicle/...``).
+    ``lease_s`` is the Zenoh link lease this session announces: a peer that hears nothing from
+    it for that long closes the link (and drops what it had queued for it). It is long so that
+    a process that is only slow (stopped, or starved on a loaded machine) keeps its links and
+    its messages; a process that dies closes its sockets and is seen gone at once.
     """
 
     prefix: str = "hil"
@@ -55,8 +59,10 @@ class BusConfig:
     lowlatency: bool = False
     # --secure (docs/security.md): mutual TLS with these files and the access-control policy.
     security: SecurityConfig | None = None
+    lease_s: float = 60.0
 
     def __post_init__(self) -> None:
+        require(0.5 <= self.lease_s <= 3600, "lease_s", "must be in [0.5, 3600] s")
         require(bool(self.prefix) and "/" not in self.prefix, "prefix", "one non-empty chunk")
         require(bool(self.vehicle) and "/" not in self.vehicle, "vehicle", "one non-empty chunk")
         for ep in (*self.connect, *self.listen):
@@ -86,8 +92,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     c.insert_json5("adminspace/enabled", "true")
     c.insert_json5("open/return_conditions/connect_scouted", "false")
-    # Detect a frozen peer in about 1 s instead of the 10 s default (ZENOH_NOTES.md).
-    c.insert_json5("transport/link/tx/lease", "1000")
+    # A silent peer is dropped after lease_s (the launcher sets its stall limit): a 1 s lease
+    # dropped a service stopped or starved for longer, with the messages queued for it.
+    c.insert_json5("transport/link/tx/lease", str(round(cfg.lease_s * 1000)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
     if cfg.lowlatency:
         c.insert_json5("transport/unicast/lowlatency", "true")
@@ -210,9 +217,12 @@ class Bus:
         Endpoints, mode and key prefix.
     name : str
         The service name (used for the liveliness token, status key and logs).
+    session : zenoh.Session, optional
+        An open session to use instead of opening one (the services of a process group share
+        their process's session, ``shared/group.py``); it is then not closed by :meth:`close`.
     """
 
-    def __init__(self, cfg: BusConfig, name: str) -> None:
+    def __init__(self, cfg: BusConfig, name: str, session: zenoh.Session | None = None) -> None:
         self.cfg = cfg
         self.name = name
         self.counters = Counters()
@@ -220,7 +230,8 @@ class Bus:
         # Only effective before this process's first session; inherited by the services the
         # launcher starts. The environment wins.
         os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
-        self.session = zenoh.open(zenoh_config(cfg))
+        self._own_session = session is None
+        self.session = zenoh.open(zenoh_config(cfg)) if session is None else session
         self._publishers: dict[str, TopicPublisher] = {}
         self._raw_publishers: dict[str, zenoh.Publisher] = {}
         self._subs: list[zenoh.Subscriber] = []
@@ -348,7 +359,8 @@ class Bus:
             p.undeclare()
         for rp in self._raw_publishers.values():
             rp.undeclare()
-        self.session.close()
+        if self._own_session:
+            self.session.close()
 
 
 def query_json(

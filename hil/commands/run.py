@@ -92,6 +92,20 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="ADDR",
         help="where --view listens (default 127.0.0.1: this machine only)",
     )
+    p.add_argument(
+        "--prefix",
+        metavar="NAME",
+        help="first chunk of every key of the run (default hil); runs at the same time on one "
+        "network need different prefixes (hil sweep --jobs gives each its own)",
+    )
+    p.add_argument(
+        "--group",
+        action="append",
+        metavar="NAME,NAME[,...]|all",
+        help="run these services in one process, linked in memory (repeatable; `all` for one "
+        "process; default: the scenario's `processes` section, else one process per service). "
+        "The series is the same; monitor, record, check and --external keep working",
+    )
     p.set_defaults(func=run)
 
 
@@ -143,6 +157,18 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a command-line override out of range (__post_init__)
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
+    if args.prefix is not None and (not args.prefix or "/" in args.prefix):
+        print(f"hil run: --prefix {args.prefix!r}: one key chunk, no '/'", file=sys.stderr)
+        return 2
+    groups = None
+    if args.group:
+        from hil.scenario import normalize_groups
+
+        try:
+            groups = normalize_groups([g.split(",") for g in args.group])
+        except ValueError as exc:
+            print(f"hil run: --group: {exc}", file=sys.stderr)
+            return 2
     out = args.out or default_out(sc.name)
     secure = decide_secure(args.secure, tuple(args.listen), args.keys)
     if args.keys is not None and not secure:
@@ -174,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
             view_port=args.view,
             view_host=args.view_host,
             shadow=args.shadow,
+            groups=groups,
+            prefix=args.prefix,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
