@@ -22,7 +22,6 @@ PASS/FAIL/SKIP line per check with the reason; the exit status is 1 when any che
 
 from __future__ import annotations
 
-import importlib
 import itertools
 import json
 import math
@@ -35,8 +34,8 @@ from typing import Any
 import zenoh
 
 from hil.join import Target
+from services.registry import service_class
 from shared.bus import query_json
-from shared.names import SERVICES
 from shared.protocol import (
     TOPICS,
     AcqBuffer,
@@ -51,7 +50,6 @@ from shared.protocol import (
     done_key,
     status_key,
 )
-from shared.runtime import Service
 
 
 @dataclass(frozen=True)
@@ -75,17 +73,6 @@ class Expect:
     n_samples: int = 500
     fs_hz: float = 10_000.0
     max_age_s: float = 0.5
-
-
-def service_class(name: str) -> type[Service[Any]]:
-    """The Service subclass of ``services/<name>/service.py``."""
-    if name not in SERVICES:
-        raise KeyError(f"unknown service {name!r}; one of {', '.join(SERVICES)}")
-    mod = importlib.import_module(f"services.{name}.service")
-    for obj in vars(mod).values():
-        if isinstance(obj, type) and issubclass(obj, Service) and name == obj.NAME:
-            return obj
-    raise KeyError(f"services/{name}/service.py declares no Service named {name!r}")
 
 
 class Listener:

@@ -12,10 +12,11 @@ import dataclasses
 import json
 from pathlib import Path
 
-from hil.check import Check, Expect, check_buffers, check_dones, check_topic, service_class
+from hil.check import Check, Expect, check_buffers, check_dones, check_topic
 from hil.meaning import Observed, meaning_checks, observe
 from hil.record import Recording, load_json_meta, read_mcap
 from hil.scenario import Scenario
+from services.registry import service_class
 from shared.config import ConfigError, from_mapping
 from shared.names import SERVICES
 from shared.protocol import TOPICS, AcqBuffer

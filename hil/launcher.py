@@ -31,14 +31,8 @@ import numpy as np
 import zenoh
 
 from hil.scenario import Scenario, service_config
-from services.acquisition.service import AcquisitionService
 from services.clock.core import BeaconClock, ClockConfig
-from services.controller.service import ControllerService
-from services.localizer.service import LocalizerService
-from services.modem.service import ModemService
-from services.plant.service import PlantService
-from services.ship.service import ShipService
-from services.ship_modem.service import ShipModemService
+from services.registry import service_classes
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import Supervisor
@@ -61,18 +55,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-SERVICE_CLASSES: dict[str, type[Service[Any]]] = {
-    cls.NAME: cls
-    for cls in (
-        ShipService,
-        PlantService,
-        AcquisitionService,
-        LocalizerService,
-        ControllerService,
-        ModemService,
-        ShipModemService,
-    )
-}
+SERVICE_CLASSES: dict[str, type[Service[Any]]] = service_classes()
 SLOW_REPORT_S = 2.0
 """Lockstep: a tick waiting this long for a service names it on the progress line."""
 RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")

@@ -836,7 +836,7 @@ def _twin_outputs(
     prime: Callable[[Any], None] | None = None,
     from_s: float = -math.inf,
 ) -> list[Message]:
-    from hil.check import service_class
+    from services.registry import service_class
 
     cls = service_class(name)
     cfg, rt = service_config(obs.scenario, name), _runtime(obs)

@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hil.check import service_class
 from hil.record import (
     Recording,
     header_time_s,
     load_json_meta,
 )
 from hil.scenario import Scenario, load_scenario
+from services.registry import service_class
 from shared.bus import BusConfig, zenoh_config
 from shared.config import ConfigError, from_mapping
 from shared.protocol import (

@@ -68,7 +68,7 @@ class ProcessesConfig:
     """How the services map onto processes (``docs/architecture.md``, process groups).
 
     ``groups``: each list of services runs in one process, linked in memory
-    (``shared/group.py``); ``[all]`` puts all six in one. Every other service runs in its own
+    (``shared/group.py``); ``[all]`` puts all of them in one. Every other service runs in its own
     process (the default: one process per service).
     """
 

@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.check import service_class
 from hil.launcher import RunOptions
 from hil.meaning import CONTROLLER_FIELDS, MODEM_FIELDS, PLANT_FIELDS
+from services.registry import service_class
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, zenoh_config
 from shared.config import from_mapping, load_yaml
 from shared.geometry import wrap_angle

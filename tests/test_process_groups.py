@@ -103,7 +103,7 @@ def test_grouped_layouts_give_byte_identical_series(tmp_path: Path, no_orphans: 
         series[name] = (out / "series.csv").read_bytes()
         docs[name] = doc
         pids = {s["name"]: s["pid"] for s in doc["services"]}
-        assert len(set(pids.values())) == 6 - sum(len(g) - 1 for g in groups), pids
+        assert len(set(pids.values())) == len(SERVICES) - sum(len(g) - 1 for g in groups), pids
         dropped = doc["faults"]["buffer"]["dropped"]
         assert dropped > 0, doc["faults"]
     assert series["grouped"] == series["separate"]
