@@ -62,6 +62,9 @@ class Scenario:
             f"the control period must equal one buffer (n_samples / fs_hz = {window} s)",
         )
         require(self.stall_timeout_s > 0, "stall_timeout_s", "must be > 0")
+        require(
+            self.duration_s >= self.dt_s, "duration_s", f"must be at least one period ({self.dt_s} s)"
+        )
 
     @property
     def disturbance_t_s(self) -> float | None:

@@ -48,7 +48,61 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.set_defaults(func=run)
 
 
+def precheck(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line before anything heavy is imported, or None.
+
+    The scenario file is parsed here with the safe loader (size, alias and depth limits,
+    ``shared/safe_yaml.py``), so a hostile file is refused in well under a second; the
+    output folder must be creatable and writable; locators must look like ``proto/addr``."""
+    from shared.config import ConfigError, load_yaml
+
+    ref = Path(args.scenario)
+    if ref.suffix or ref.exists():
+        try:
+            load_yaml(ref)
+        except ConfigError as exc:
+            return f"bad scenario: {exc}"
+    if args.duration is not None and not 0 < args.duration <= 86400:
+        return f"--duration {args.duration:g}: must be in (0, 86400] s"
+    if args.wait is not None and args.wait < 0:
+        return f"--wait {args.wait:g}: must be >= 0"
+    for loc in args.listen:
+        proto, sep, addr = loc.partition("/")
+        host, colon, port = addr.rpartition(":")
+        if not (sep and proto in ("tcp", "udp", "tls", "quic") and colon and host):
+            return f"--listen {loc!r}: not a locator like tcp/192.168.1.10:7447"
+        if not port.isdigit() or not 0 <= int(port) <= 65535:
+            return f"--listen {loc!r}: port must be a number in 0..65535"
+    for what, path in (("--out", args.out), ("--record", args.record)):
+        if path is None:
+            continue
+        folder = path if what == "--out" else path.parent
+        problem = _unwritable(folder)
+        if problem:
+            return f"{what} {path}: {problem}"
+    return None
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why ``folder`` cannot be created and written to, or None (it is created)."""
+    import os
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".hil-write-test-")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        return f"cannot write there ({exc.strerror or exc})"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    problem = precheck(args)
+    if problem:
+        print(f"hil run: {problem}", file=sys.stderr)
+        return 2
     from hil.launcher import RunError
     from hil.run import apply_cli, default_out, execute, parse_external, summary_table
     from hil.scenario import load_scenario
