@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from shared import protocol as P  # noqa: N812 (short name used throughout)
+from shared.names import SERVICES
 from shared.protocol_doc import generated
 
 RNG = np.random.default_rng(7)
@@ -174,7 +175,7 @@ def test_topic_table_is_consistent() -> None:
     assert len(set(ids)) == len(ids)
     keys = [t.suffix for t in P.TOPICS.values()]
     assert len(set(keys)) == len(keys)
-    assert {t.publisher for t in P.TOPICS.values()} - {"clock", "app"} == set(P.SERVICES)
+    assert {t.publisher for t in P.TOPICS.values()} - {"clock", "app"} == set(SERVICES)
     assert P.TOPICS["buffer"].key("hil", "auv1") == "hil/auv1/acq/buffer"
 
 

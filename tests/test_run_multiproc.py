@@ -170,18 +170,23 @@ def test_subscribers_reject_malformed_messages_and_go_on(tmp_path: Path,
 
     def inject(locator: str) -> None:
         session = zenoh.open(zenoh_config(BusConfig(mode="client", connect=(locator,))))
-        # A put right after open can go out before the session has learnt the subscribers'
-        # routes and be lost; give the declarations time to arrive.
-        time.sleep(1.0)
+        names = ("ship_truth", "auv_truth", "beacon", "nav", "buffer", "fix", "thrust",
+                 "telemetry")
+        # BLOCK, and only once every key has a subscriber: a put dropped under congestion, or
+        # sent before the session has learnt the routes, would never reach the service.
+        pubs = {n: session.declare_publisher(TOPICS[n].key("hil", "auv1"),
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+                for n in names}
         try:
-            for name in ("ship_truth", "auv_truth", "beacon", "nav", "buffer", "fix", "thrust",
-                         "telemetry"):
-                key = TOPICS[name].key("hil", "auv1")
+            assert _wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 60)
+            for name, pub in pubs.items():
                 for p in payloads:
-                    session.put(key, p)
+                    pub.put(p)
                 sent[name] = len(payloads)
-            time.sleep(0.5)
+            time.sleep(0.5)  # let the transmit queue drain before the session closes
         finally:
+            for pub in pubs.values():
+                pub.undeclare()
             session.close()
 
     rec = run_scenario(sc, RunOptions(out_dir=tmp_path / "bad", progress=False,
