@@ -63,7 +63,9 @@ class Scenario:
         )
         require(self.stall_timeout_s > 0, "stall_timeout_s", "must be > 0")
         require(
-            self.duration_s >= self.dt_s, "duration_s", f"must be at least one period ({self.dt_s} s)"
+            self.duration_s >= self.dt_s,
+            "duration_s",
+            f"must be at least one period ({self.dt_s} s)",
         )
 
     @property
@@ -101,7 +103,7 @@ def load_scenario(ref: str) -> Scenario:
         Naming the file, the dotted key and the reason.
     """
     path = Path(ref)
-    if not path.suffix and not path.exists():
+    if not path.suffix and not path.is_file():
         if ref not in BUILTIN:
             raise ConfigError(
                 ref, "", f"no such file, and not a built-in scenario ({', '.join(BUILTIN)})"

@@ -28,6 +28,7 @@ from typing import Any, Literal
 import zenoh
 
 from shared.config import require
+from shared.plausibility import UNTRUSTED_CODES, reject_code
 from shared.protocol import (
     Message,
     Topic,
@@ -115,6 +116,7 @@ class Counters:
     received: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
     reject_reasons: Counter[str] = field(default_factory=Counter)
+    untrusted: Counter[str] = field(default_factory=Counter)
     deadline_misses: int = 0
     last_reject: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -131,6 +133,8 @@ class Counters:
             "rejected_by_topic": dict(self.rejected),
             "reject_reasons": dict(self.reject_reasons.most_common(20)),
             "last_reject": self.last_reject,
+            "untrusted": sum(self.untrusted.values()),
+            "untrusted_by_topic": dict(self.untrusted),
             "deadline_misses": self.deadline_misses,
             **self.extra,
         }
@@ -299,15 +303,28 @@ class Bus:
         self._queryables.append(self.session.declare_queryable(key, handler))
 
     # -- rejects ------------------------------------------------------------------------------
-    def reject(self, topic: str, reason: str) -> None:
-        """Count and log (rate-limited) a message that could not be used."""
+    def reject(self, topic: str, code: str, detail: str = "") -> None:
+        """Count a message that could not be used under ``code`` (one of
+        :data:`shared.plausibility.REJECT_CODES`; implausible ones also count as untrusted)
+        and log it, rate-limited, with ``detail`` (the offending value goes only to the log,
+        so an attacker cannot grow the status answer)."""
         c = self.counters
+        code = reject_code(code)
         c.rejected[topic] += 1
-        c.reject_reasons[reason.split(":")[0][:80]] += 1
-        c.last_reject = f"{topic}: {reason}"
+        c.reject_reasons[code] += 1
+        if code in UNTRUSTED_CODES:
+            c.untrusted[topic] += 1
+        c.last_reject = f"{topic}: {code}"
         n = sum(c.rejected.values())
         if n <= 10 or n % 100 == 0:
-            log.warning("%s rejected a message on %s (%d so far): %s", self.name, topic, n, reason)
+            log.warning(
+                "%s rejected a message on %s (%d so far): %s: %s",
+                self.name,
+                topic,
+                n,
+                code,
+                detail[:200],
+            )
 
     def close(self) -> None:
         """Undeclare everything and close the session."""

@@ -41,6 +41,14 @@ import numpy as np
 
 from shared.bus import Bus, BusConfig, TopicPublisher
 from shared.config import ConfigError, from_mapping, load_yaml, require
+from shared.plausibility import (
+    SeqWindow,
+    beacon_plausible,
+    done_plausible,
+    future_dated,
+    tick_plausible,
+    track_plausible,
+)
 from shared.protocol import (
     TOPICS,
     ClockTick,
@@ -56,6 +64,11 @@ log = logging.getLogger(__name__)
 C = TypeVar("C")
 _TICK_TAG = "\x00tick"
 _DONE_TAG = "\x00done:"
+# Which topic ids each service's done may count (the topics it publishes).
+_OUTPUT_IDS: dict[str, frozenset[int]] = {
+    who: frozenset(t.id for t in TOPICS.values() if t.publisher == who)
+    for who in {t.publisher for t in TOPICS.values()}
+}
 
 
 TRACE_ENV = "HIL_TRACE"
@@ -136,6 +149,12 @@ class Service(Generic[C]):
         """Service-specific counters added to the status answer."""
         return {}
 
+    def unusable(self, topic: str, msg: Message) -> str | None:
+        """``"unusable"`` when a decoded input is valid on the wire but not for this service
+        (e.g. a buffer with another channel count than configured), else None. It is then
+        refused and counted before :meth:`on_message` sees it."""
+        return None
+
     def realtime_phase_s(self) -> float:
         """Realtime, timer-driven: offset of this service's timer from the period grid."""
         return 0.0
@@ -189,6 +208,7 @@ class Runner:
             s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
         }
         self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
+        self._seq: dict[str, SeqWindow] = {n: SeqWindow() for n in service_cls.INPUTS}
         for name, count in runtime.taken_base:  # a restarted service rejoining (faults.md)
             if TOPICS[name].id in self._taken:
                 self._taken[TOPICS[name].id] = count
@@ -245,57 +265,118 @@ class Runner:
                     self._lockstep_advance()
         except Exception as exc:  # never let one message end this session's deliveries
             log.exception("%s: failed on a message tagged %r", self.cls.NAME, tag)
-            self.bus.reject(tag.lstrip("\x00"), f"runtime error: {type(exc).__name__}: {exc}")
+            self.bus.reject(tag.lstrip("\x00"), "runtime_error", f"{type(exc).__name__}: {exc}")
 
     def _handle(self, tag: str, payload: bytes) -> None:
         if tag == _TICK_TAG:
-            try:
-                tick = decode(payload, ClockTick)
-            except DecodeError as exc:
-                self.bus.reject("tick", str(exc))
-                return
-            self.bus.counters.received["tick"] += 1
-            if self.runtime.clock == "realtime":
-                # The launcher's time beacons (one a second) say "now is t_s": each one that
-                # came faster than any before moves t = 0 to match (a minimum-delay filter),
-                # so one beacon delayed by a stall does not skew this service's clock against
-                # the others' for the whole run (the acquisition's lag is only 5 ms).
-                est = time.monotonic() - tick.t_s
-                if self.epoch is None or (self._epoch_from_beacons and est < self.epoch):
-                    self.epoch = est
-                return
-            if self._tick is None or tick.tick > self._tick.tick:
-                self._tick = tick
+            self._handle_tick(payload)
             return
         if tag.startswith(_DONE_TAG):
-            who = tag[len(_DONE_TAG) :]
-            try:
-                done = decode(payload, Done)
-            except DecodeError as exc:
-                self.bus.reject(f"done/{who}", str(exc))
-                return
-            prev = self._done[who]
-            if prev is None or done.tick > prev.tick:
-                self._done[who] = done
-                if self._tick_from_dones:
-                    self._tick_from_upstream()
+            self._handle_done(tag[len(_DONE_TAG) :], payload)
             return
+        # Counted before any check: the producer's done counts what it put, whatever arrives.
         self._taken[TOPICS[tag].id] += 1
         try:
             msg = decode(payload, self._expect[tag])
         except DecodeError as exc:
-            self.bus.reject(tag, str(exc))
+            self.bus.reject(tag, "malformed", str(exc))
+            return
+        code = self._implausible(tag, msg)
+        if code:
+            self.bus.reject(tag, code, f"seq {msg.seq}, t_s {msg.t_s!r}")
             return
         self.bus.counters.received[tag] += 1
         try:
             self.service.on_message(tag, msg)
         except Exception as exc:  # a bad-but-decodable message must not kill the service
             log.exception("%s: handler failed on %s", self.cls.NAME, tag)
-            self.bus.reject(tag, f"handler error: {type(exc).__name__}: {exc}")
+            self.bus.reject(tag, "handler_error", f"{type(exc).__name__}: {exc}")
             return
         realtime = self.runtime.clock == "realtime"
         if realtime and tag == self.cls.REALTIME_TRIGGER and self.epoch is not None:
             self._step(self._now(), -1)
+
+    def _present_s(self) -> float | None:
+        """The receiver's present (shared/plausibility.py): t of the tick it waits for in
+        lockstep, the time since the epoch in realtime (None before the epoch is known)."""
+        if self.runtime.clock == "lockstep":
+            return (self._next_tick() + 1) * self.runtime.dt_s  # a period of slack: t_{k+1}
+        return None if self.epoch is None else self._now()
+
+    def _next_tick(self) -> int:
+        """The lockstep tick this service steps next."""
+        return max(self._stepped + 1, self.runtime.start_tick)
+
+    def _implausible(self, tag: str, msg: Message) -> str | None:
+        """Reject code of a decoded input that cannot be genuine or cannot be used, or None."""
+        present = self._present_s()
+        if future_dated(msg.t_s, present):
+            return "future_dated"
+        track = getattr(msg, "track", None)
+        if isinstance(track, np.ndarray) and not track_plausible(track, msg.t_s):
+            return "track_future"
+        if not self._seq[tag].accept(msg.seq, msg.t_s, present):
+            return "seq_window"
+        return self.service.unusable(tag, msg)
+
+    def _handle_tick(self, payload: bytes) -> None:
+        try:
+            tick = decode(payload, ClockTick)
+        except DecodeError as exc:
+            self.bus.reject("tick", "malformed", str(exc))
+            return
+        if self.runtime.clock == "realtime":
+            # The launcher's time beacons (one a second) say "now is t_s": each one that
+            # came faster than any before moves t = 0 to match (a minimum-delay filter),
+            # so one beacon delayed by a stall does not skew this service's clock against
+            # the others' for the whole run (the acquisition's lag is only 5 ms). A beacon
+            # that would move an established epoch by more than a bound is refused.
+            now = time.monotonic()
+            code = beacon_plausible(self.epoch, now, tick.t_s)
+            if code:
+                self.bus.reject("tick", code, f"beacon t_s {tick.t_s!r}")
+                return
+            self.bus.counters.received["tick"] += 1
+            est = now - tick.t_s
+            if self.epoch is None or (self._epoch_from_beacons and est < self.epoch):
+                self.epoch = est
+            return
+        code = tick_plausible(tick.tick, tick.t_s, self.runtime.dt_s, self._next_tick())
+        if code is None and self._tick is not None and tick.tick <= self._tick.tick:
+            code = ""  # the tick already waited for, again
+        if code:
+            self.bus.reject("tick", code, f"tick {tick.tick}, expected {self._next_tick()}")
+        if code is not None:
+            return
+        self.bus.counters.received["tick"] += 1
+        self._tick = tick
+
+    def _handle_done(self, who: str, payload: bytes) -> None:
+        try:
+            done = decode(payload, Done)
+        except DecodeError as exc:
+            self.bus.reject(f"done/{who}", "malformed", str(exc))
+            return
+        prev = self._done[who]
+        counts = done.counts()
+        code = done_plausible(
+            done.tick,
+            done.t_s,
+            counts,
+            None if prev is None else prev.tick,
+            None if prev is None else prev.counts(),
+            self._next_tick(),
+            self.runtime.dt_s,
+        )
+        if code is None and not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
+            code = "done_inconsistent"  # it counts topics that service does not publish
+        if code:
+            self.bus.reject(f"done/{who}", code, f"done tick {done.tick}, counts {counts}")
+        if code is not None:
+            return
+        self._done[who] = done
+        if self._tick_from_dones:
+            self._tick_from_upstream()
 
     def _tick_from_upstream(self) -> None:
         """Tick k (and t_k) once every same-tick upstream has announced done(k)."""

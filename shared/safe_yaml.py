@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 from yaml.composer import Composer
@@ -52,7 +52,7 @@ _CORE_RESOLVERS: tuple[tuple[str, str, str], ...] = (
 class _Loader(yaml.SafeLoader):
     """SafeLoader with YAML 1.2 core scalars and limits on aliases, depth and keys."""
 
-    yaml_implicit_resolvers: dict[str | None, list[tuple[str, re.Pattern[str]]]] = {}
+    yaml_implicit_resolvers: ClassVar[dict[str | None, list[tuple[str, re.Pattern[str]]]]] = {}
 
     def __init__(self, stream: str) -> None:
         super().__init__(stream)
@@ -73,7 +73,9 @@ class _Loader(yaml.SafeLoader):
         try:
             if self._depth > MAX_DEPTH:
                 mark = self.peek_event().start_mark
-                raise ConfigTextError(f"line {mark.line + 1}: nested deeper than {MAX_DEPTH} levels")
+                raise ConfigTextError(
+                    f"line {mark.line + 1}: nested deeper than {MAX_DEPTH} levels"
+                )
             return Composer.compose_node(self, parent, index)
         finally:
             self._depth -= 1
@@ -94,7 +96,7 @@ class _Loader(yaml.SafeLoader):
                         f"line {key_node.start_mark.line + 1}: key {shown!r} is not a string "
                         "(quote it)"
                     )
-        return super().construct_mapping(node, deep=deep)  # type: ignore[arg-type]
+        return super().construct_mapping(node, deep=deep)
 
 
 def _expanded_size(node: Node, memo: dict[int, int]) -> int:
@@ -117,7 +119,7 @@ for _tag, _pattern, _first in _CORE_RESOLVERS:
 
 
 def _construct_int(loader: yaml.SafeLoader, node: Node) -> int:
-    text = str(loader.construct_scalar(node))  # type: ignore[arg-type]
+    text = str(loader.construct_scalar(node))
     if text.startswith("0o"):
         return int(text[2:], 8)
     if text.startswith("0x"):
@@ -126,7 +128,7 @@ def _construct_int(loader: yaml.SafeLoader, node: Node) -> int:
 
 
 def _construct_float(loader: yaml.SafeLoader, node: Node) -> float:
-    text = str(loader.construct_scalar(node)).lower()  # type: ignore[arg-type]
+    text = str(loader.construct_scalar(node)).lower()
     if text.endswith(".inf"):
         return float("-inf") if text.startswith("-") else float("inf")
     if text == ".nan":

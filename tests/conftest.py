@@ -110,8 +110,8 @@ class FakeBus:
     def put_key(self, key: str, payload: bytes) -> None:
         pass
 
-    def reject(self, topic: str, reason: str) -> None:
-        raise AssertionError(f"FakeBus: a message on {topic} was rejected: {reason}")
+    def reject(self, topic: str, code: str, detail: str = "") -> None:
+        raise AssertionError(f"FakeBus: a message on {topic} was rejected: {code}: {detail}")
 
     def announce(self) -> None:
         pass

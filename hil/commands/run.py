@@ -57,7 +57,7 @@ def precheck(args: argparse.Namespace) -> str | None:
     from shared.config import ConfigError, load_yaml
 
     ref = Path(args.scenario)
-    if ref.suffix or ref.exists():
+    if ref.suffix or ref.is_file():
         try:
             load_yaml(ref)
         except ConfigError as exc:

@@ -50,6 +50,19 @@ class LocalizerService(Service[LocalizerServiceConfig]):
         # With HIL_TRACE: (monotonic s, buffer seq) of each buffer taken in and fix published.
         self.trace_rx, self.trace_pub = new_trace(), new_trace()
 
+    def unusable(self, topic: str, msg: Message) -> str | None:
+        """A buffer Algorithm 1 cannot use: not the 4 hydrophones of eqs (18)-(21), another
+        sampling rate than configured, or not one control period of samples."""
+        if isinstance(msg, AcqBuffer):
+            n_expected = round(self.runtime.dt_s * self.cfg.core.fs_hz)
+            if (
+                msg.n_channels != 4
+                or abs(msg.fs_hz - self.cfg.core.fs_hz) > 1e-6 * self.cfg.core.fs_hz
+                or msg.n_samples != n_expected
+            ):
+                return "unusable"
+        return None
+
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, NavSensors):
             self.nav = msg
