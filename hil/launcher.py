@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from hil.guard import HarnessGuard
 from hil.scenario import Scenario
 from services.acquisition.service import AcquisitionService
 from services.controller.service import ControllerService
@@ -105,6 +106,8 @@ class RunRecord:
     ticks: int
     router_locator: str
     rejected_by_harness: int = 0
+    # Implausible messages the harness refused (recorded topics, dones), per topic.
+    untrusted_by_harness: dict[str, int] = field(default_factory=dict)
     # Service faults (docs/faults.md): restarts per service, kill/death/restart events, and
     # the last status of each incarnation that was killed (its counters are not lost).
     restarts: dict[str, int] = field(default_factory=dict)
@@ -145,6 +148,8 @@ class Launcher:
         self._k_issued = -1
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
+        self._epoch: float | None = None  # realtime: time.monotonic() of t = 0
+        self.guard = HarnessGuard()
 
     # -- helpers ------------------------------------------------------------------------------
     def _progress(self, text: str) -> None:
@@ -205,7 +210,21 @@ class Launcher:
         return locator
 
     def _on_recorded(self, topic: str, payload: bytes) -> None:
+        """A recorded message (on Zenoh's thread): kept unless it is implausible
+        (shared/plausibility.py), so a flood or a forgery can neither grow the launcher's
+        memory without bound nor enter the metrics unnoticed."""
+        code = self.guard.recorded(topic, payload, self._present_s())
+        if code:
+            self.guard.refuse(topic, code)
+            return
         self.recorded[topic].append(payload)
+
+    def _present_s(self) -> float | None:
+        """The run's present: t of the tick after the one issued (lockstep), the time since
+        the epoch (realtime; None before it)."""
+        if self.sc.clock == "lockstep":
+            return (max(self._k_issued, 0) + 1) * self.sc.dt_s
+        return None if self._epoch is None else time.monotonic() - self._epoch
 
     def _on_done(self, who: str, payload: bytes) -> None:
         """A service's done (on Zenoh's thread). When it completes tick k and the clock may run
@@ -217,7 +236,10 @@ class Launcher:
             return
         with self._clock_lock:
             prev = self.dones[who]
-            if prev is None or d.tick > prev.tick:
+            code = self.guard.done(who, d, prev, self._k_issued, self.sc.dt_s)
+            if code:
+                self.guard.refuse(f"done/{who}", code)
+            if code is None:
                 self.dones[who] = d
             k = self._k_issued
             if k < 0 or any(self._done_tick(s) < k for s in SERVICES):
@@ -661,7 +683,7 @@ class Launcher:
             if self.sc.clock == "lockstep":
                 ticks = self._lockstep(n_ticks)
             else:
-                epoch = time.monotonic()
+                epoch = self._epoch = time.monotonic()
                 ticks = self._realtime(epoch)
             wall = time.monotonic() - t_run0
             # Let the last messages arrive, then ask everyone for their counters.
@@ -706,6 +728,7 @@ class Launcher:
             ticks=ticks,
             router_locator=locator,
             rejected_by_harness=bad,
+            untrusted_by_harness=self.guard.untrusted_by_topic(),
             restarts=dict(self.supervisor.restarts),
             service_events=list(self.supervisor.events),
             retired_statuses=self.retired,

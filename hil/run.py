@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
-from hil.launcher import RunOptions, RunRecord, dump_json, run_scenario
+from hil.launcher import RunError, RunOptions, RunRecord, dump_json, run_scenario
 from hil.record import recording_run
 from hil.results import build_series, compute_metrics, plot_runs, write_series_csv
 from hil.scenario import Scenario
@@ -93,7 +93,61 @@ def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]
         "mpc_failures": int(ctrl.get("mpc_failures", 0)),
     }
     doc.update(fault_metrics(rec, series))
+    doc.update(untrusted_metrics(rec))
+    complete, reason = completeness(sc, series)
+    doc["complete"] = complete
+    doc["reason"] = reason
     return doc, series
+
+
+def untrusted_metrics(rec: RunRecord) -> dict[str, Any]:
+    """Implausible messages refused during the run, per topic (shared/plausibility.py): by
+    every service (every incarnation) and by the harness itself. Without --secure these are
+    the forgeries and floods that were caught; plausible forgeries are not (docs/security.md)."""
+    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    per_topic: dict[str, int] = dict(rec.untrusted_by_harness)
+    for st in statuses:
+        for topic, n in (st.get("untrusted_by_topic") or {}).items():
+            per_topic[str(topic)] = per_topic.get(str(topic), 0) + int(n)
+    total = sum(per_topic.values())
+    return {"untrusted": dict(sorted(per_topic.items())), "untrusted_total": total}
+
+
+def completeness(sc: Scenario, series: Any) -> tuple[bool, str]:
+    """(True, "") when the recorded series reaches the end of the run, else (False, why): a
+    run whose series stops early must not pass for a finished one."""
+    t = series.t
+    last = float(t[-1]) if len(t) else 0.0
+    slack = sc.dt_s / 2 if sc.clock == "lockstep" else 1.0
+    if last < sc.duration_s - slack:
+        return False, f"truncated series: AUV states end at t = {last:.2f} s of {sc.duration_s:g} s"
+    return True, ""
+
+
+def incomplete_document(sc: Scenario, reason: str) -> dict[str, Any]:
+    """metrics.json of a run cut short before any result could be collected."""
+    return {
+        "complete": False,
+        "reason": reason,
+        "scenario": sc.name,
+        "controller": sc.controller.law,
+        "clock": sc.clock,
+        "seed": sc.seed,
+        "sim_s": sc.duration_s,
+    }
+
+
+def mark_run_json(out_dir: Path, complete: bool, reason: str) -> None:
+    """Record in OUT/run.json that the run is over (tools stop looking for its router)."""
+    path = out_dir / "run.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        info = {}
+    if not isinstance(info, dict):
+        info = {}
+    info.update(finished=True, complete=complete, reason=reason, pid=None, ended=time.time())
+    dump_json(path, info)
 
 
 def fault_metrics(rec: RunRecord, series: Any) -> dict[str, Any]:
@@ -138,11 +192,18 @@ def summary_table(doc: dict[str, Any]) -> str:
         ("mean bit rate", fmt(doc["mean_bitrate_bps"] / 1e6, " Mbit/s")),
         ("localisation RMSE", fmt(doc["loc_rmse_m"], " m")),
         (
+            "untrusted (refused)",
+            f"{doc.get('untrusted_total', 0)}"
+            + "".join(f", {k} {v}" for k, v in sorted(doc.get("untrusted", {}).items())),
+        ),
+        (
             "simulated / wall",
             f"{doc['sim_s']:g} s / {doc['wall_s']:.2f} s "
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
         ),
     ]
+    if not doc.get("complete", True):
+        rows.insert(0, ("INCOMPLETE RUN", str(doc.get("reason", ""))))
     w = max(len(r[0]) for r in rows)
     lines = [f"  {k:<{w}}  {v}" for k, v in rows]
     lines.append(f"  {'service':<12} {'pid':>8} {'published':>10} {'received':>10} {'rejected':>9}")
@@ -172,12 +233,19 @@ def execute(
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
-    with recording_run(record, opts, meta) as rec_opts:
-        rec = run_scenario(sc, rec_opts)
-    doc, series = metrics_document(sc, rec)
+    try:
+        with recording_run(record, opts, meta) as rec_opts:
+            rec = run_scenario(sc, rec_opts)
+        doc, series = metrics_document(sc, rec)
+    except BaseException as exc:  # cut short (signal, stall, crash): say so, then go on failing
+        reason = cut_short_reason(exc)
+        dump_json(out_dir / "metrics.json", incomplete_document(sc, reason))
+        mark_run_json(out_dir, False, reason)
+        raise
     for s in doc["services"]:  # an outside device may not answer the status query: zeros
         s["external"] = s["name"] in external
     dump_json(out_dir / "metrics.json", doc)
+    mark_run_json(out_dir, doc["complete"], doc["reason"])
     write_series_csv(out_dir / "series.csv", series)
     plot_runs(
         out_dir / "figure.png",
@@ -188,6 +256,15 @@ def execute(
     return doc
 
 
+
+
+def cut_short_reason(exc: BaseException) -> str:
+    """One line saying why a run ended early."""
+    if isinstance(exc, KeyboardInterrupt):
+        return f"interrupted ({exc})" if str(exc) else "interrupted"
+    text = str(exc).strip().splitlines()
+    head = text[0] if text else ""
+    return f"{type(exc).__name__}: {head}" if not isinstance(exc, RunError) else head
 
 
 def parse_external(text: str | None) -> tuple[str, ...]:

@@ -423,6 +423,7 @@ class Runner:
             k, t_s = self._tick.tick, self._tick.t_s
             self._step(t_s, k)
             self._stepped = k
+            self._clamp_taken()
             if self.bus.flush is not None:
                 self.bus.flush(t_s)
             ids, counts = self.out.put_counts()
@@ -435,6 +436,18 @@ class Runner:
                 put_counts=np.array(counts, np.uint32),
             )
             self.bus.put_key(self._done_key, done.encode())
+
+    def _clamp_taken(self) -> None:
+        """After a lockstep step: no producer can have put more than its done counts (its
+        next messages need the next tick, which needs this service's done), so anything
+        taken beyond that was forged. Forgetting it keeps a flood that has stopped from
+        letting this service step ahead of its data for the rest of the run."""
+        for d in self._done.values():
+            if d is None:
+                continue
+            for tid, count in d.counts().items():
+                if self._taken.get(tid, 0) > count:
+                    self._taken[tid] = count
 
     def _now(self) -> float:
         return time.monotonic() - (self.epoch or 0.0)

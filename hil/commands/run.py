@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -126,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil run: bad option: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_out(sc.name)
+    # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
+    # stopped and metrics.json says the run was cut short.
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         doc = execute(
             sc,
@@ -139,11 +143,25 @@ def run(args: argparse.Namespace) -> int:
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("hil run: interrupted; every service has been stopped", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"hil run: {exc or 'interrupted'}; every service has been stopped", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    except OSError as exc:  # e.g. the output folder vanished or filled up during the run
+        print(f"hil run: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     print(summary_table(doc))
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
     if args.record:
         print(f"  every message in {args.record}")
+    if not doc.get("complete", True):
+        print(f"hil run: the run is incomplete: {doc.get('reason')}", file=sys.stderr)
+        return 1
     return 0
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM reached the launcher."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise Terminated("terminated by SIGTERM")

@@ -1,0 +1,94 @@
+"""The launcher's plausibility checks on what it takes in (``shared/plausibility.py``).
+
+Without ``--secure`` the launcher cannot tell who put a message, so it judges recorded messages
+and dones by what they claim, as the services do: a done for a tick not yet issued, going back
+or counting another service's topics is refused (it would move the clock); a recorded message
+dated beyond the present, with a track reaching into the future, or outside its topic's
+sequence window is not recorded (it would enter the metrics, and a flood would grow the
+launcher's memory). Refusals are counted per topic and reported as ``untrusted`` in
+metrics.json; the values go to the rate-limited log only.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import Counter
+
+from shared.plausibility import (
+    SeqWindow,
+    done_plausible,
+    future_dated,
+    track_plausible,
+)
+from shared.protocol import HEADER, MAGIC, TOPICS, DecodeError, Done, decode
+
+log = logging.getLogger(__name__)
+
+_OUTPUT_IDS: dict[str, frozenset[int]] = {
+    who: frozenset(t.id for t in TOPICS.values() if t.publisher == who)
+    for who in {t.publisher for t in TOPICS.values()}
+}
+
+
+class HarnessGuard:
+    """Plausibility state of one run's launcher (sequence windows) and its refusal counts."""
+
+    def __init__(self) -> None:
+        self._seq: dict[str, SeqWindow] = {}
+        self._untrusted: Counter[str] = Counter()
+        self._lock = threading.Lock()  # recorded messages and dones come on Zenoh's thread
+
+    def recorded(self, topic: str, payload: bytes, present_s: float | None) -> str | None:
+        """Reject code of a message on a recorded topic, or None to record it.
+
+        Malformed payloads are kept (the decoder counts them at the end of the run, as
+        before); a track is checked only for the topics that carry one."""
+        if len(payload) < HEADER.size:
+            return None
+        magic, _version, _type, seq, t_s = HEADER.unpack_from(payload, 0)
+        if magic != MAGIC:
+            return None
+        if future_dated(t_s, present_s):
+            return "future_dated"
+        if topic in ("ship_truth", "auv_truth"):
+            try:
+                msg = decode(payload, TOPICS[topic].message)
+            except DecodeError:
+                return None
+            track = getattr(msg, "track", None)
+            if track is not None and not track_plausible(track, msg.t_s):
+                return "track_future"
+        with self._lock:
+            window = self._seq.setdefault(topic, SeqWindow())
+            if not window.accept(seq, t_s, present_s):
+                return "seq_window"
+        return None
+
+    def done(self, who: str, d: Done, prev: Done | None, k_issued: int, dt_s: float) -> str | None:
+        """Reject code of a done from ``who`` (``""``: a harmless repeat), or None to use it."""
+        counts = d.counts()
+        code = done_plausible(
+            d.tick,
+            d.t_s,
+            counts,
+            None if prev is None else prev.tick,
+            None if prev is None else prev.counts(),
+            k_issued,
+            dt_s,
+        )
+        if code is None and not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
+            code = "done_inconsistent"
+        return code
+
+    def refuse(self, topic: str, code: str) -> None:
+        """Count one refused message (logged, rate-limited)."""
+        with self._lock:
+            self._untrusted[topic] += 1
+            n = sum(self._untrusted.values())
+        if n <= 10 or n % 1000 == 0:
+            log.warning("harness refused a message on %s (%d so far): %s", topic, n, code)
+
+    def untrusted_by_topic(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._untrusted)

@@ -1,0 +1,200 @@
+"""Forged and flooded messages from an outside Zenoh session (no --secure): refused, counted as
+untrusted, and unable to stall or change a lockstep run (issue 12, docs/security.md).
+
+The intruder is a client of the run's own router on loopback, as a laptop on the lab network
+would be; it starts when the run is ready and acts once it has seen a given tick.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from hil.launcher import RunOptions, RunRecord, run_scenario
+from hil.results import build_series, write_series_csv
+from hil.run import metrics_document
+from shared.bus import BusConfig, zenoh_config
+from shared.protocol import (
+    TOPICS,
+    AcqBuffer,
+    AuvState,
+    ClockTick,
+    Done,
+    ThrustCommand,
+    decode,
+    done_key,
+)
+from tests.conftest import scenario
+
+pytestmark = pytest.mark.multiproc
+
+PREFIX, VEHICLE = "hil", "auv1"
+
+
+def key(topic: str) -> str:
+    return TOPICS[topic].key(PREFIX, VEHICLE)
+
+
+def done(tick: int, ids: list[int], counts: list[int], dt_s: float = 0.05) -> bytes:
+    return Done(
+        seq=tick,
+        t_s=tick * dt_s,
+        tick=tick,
+        n_topics=len(ids),
+        topic_ids=np.array(ids, np.uint32),
+        put_counts=np.array(counts, np.uint32),
+    ).encode()
+
+
+@dataclass
+class Intruder:
+    """An outside session on the run's router that runs ``attack(session, k)`` once, on the
+    first tick k >= ``at_tick`` it sees (on Zenoh's thread, so the clock is at k meanwhile)."""
+
+    attack: Callable[[zenoh.Session, int], None]
+    at_tick: int = 10
+    session: zenoh.Session | None = None
+    fired: threading.Event = field(default_factory=threading.Event)
+    error: list[BaseException] = field(default_factory=list)
+
+    def start(self, locator: str) -> None:
+        cfg = BusConfig(prefix=PREFIX, vehicle=VEHICLE, mode="client", connect=(locator,))
+        self.session = zenoh.open(zenoh_config(cfg))
+        self._sub = self.session.declare_subscriber(key("tick"), self._on_tick)
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        if self.fired.is_set():
+            return
+        k = decode(sample.payload.to_bytes(), ClockTick).tick
+        if k < self.at_tick:
+            return
+        self.fired.set()
+        try:
+            assert self.session is not None
+            self.attack(self.session, k)
+        except BaseException as exc:  # reported by the test
+            self.error.append(exc)
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+
+
+def run(out: Path, sc: Any, intruder: Intruder | None = None) -> RunRecord:
+    opts = RunOptions(out_dir=out, progress=False)
+    if intruder is not None:
+        opts = replace(opts, on_ready=intruder.start)
+    try:
+        return run_scenario(sc, opts)
+    finally:
+        if intruder is not None:
+            intruder.close()
+
+
+def same_series(a: RunRecord, b: RunRecord, tmp: Path) -> None:
+    """series.csv of the two runs, byte for byte."""
+    write_series_csv(tmp / "a.csv", build_series(a.messages))
+    write_series_csv(tmp / "b.csv", build_series(b.messages))
+    assert (tmp / "a.csv").read_bytes() == (tmp / "b.csv").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory: pytest.TempPathFactory) -> RunRecord:
+    """The reference: the same short lockstep run with nobody else on the bus."""
+    return run(tmp_path_factory.mktemp("clean"), scenario("nominal", duration_s=2.0))
+
+
+def test_forged_ticks_and_dones_neither_stall_nor_change_lockstep(
+    clean: RunRecord, tmp_path: Path, no_orphans: None
+) -> None:
+    dt = 0.05
+    plant_ids = [TOPICS["auv_truth"].id, TOPICS["nav"].id]
+
+    def attack(s: zenoh.Session, k: int) -> None:
+        s.put(key("tick"), ClockTick(seq=1, t_s=(k + 10) * dt, tick=k + 10, dt_s=dt).encode())
+        # A done ten ticks ahead, one for tick 0 (the past), and one of the plant's counting
+        # the localizer's fix topic.
+        s.put(done_key(PREFIX, VEHICLE, "localizer"), done(k + 10, [TOPICS["fix"].id], [k + 10]))
+        s.put(done_key(PREFIX, VEHICLE, "acquisition"), done(0, [TOPICS["buffer"].id], [0]))
+        s.put(done_key(PREFIX, VEHICLE, "plant"), done(k, [*plant_ids, TOPICS["fix"].id], [1] * 3))
+
+    intruder = Intruder(attack)
+    rec = run(tmp_path / "attacked", scenario("nominal", duration_s=2.0), intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    assert rec.ticks == clean.ticks
+    same_series(rec, clean, tmp_path)
+    doc, _ = metrics_document(scenario("nominal", duration_s=2.0), rec)
+    assert doc["complete"] is True
+    u = doc["untrusted"]
+    # ship and plant take ticks; every reader of the three services' dones, and the harness
+    assert u.get("tick", 0) == 2, u
+    assert u.get("done/localizer", 0) >= 2 and u.get("done/acquisition", 0) >= 2, u
+    assert u.get("done/plant", 0) >= 2, u
+    assert doc["untrusted_total"] == sum(u.values())
+
+
+def test_forged_track_and_out_of_window_messages_are_refused(
+    clean: RunRecord, tmp_path: Path, no_orphans: None
+) -> None:
+    dt = 0.05
+
+    def attack(s: zenoh.Session, k: int) -> None:
+        t = k * dt
+        future = np.array([[t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [t + 5.0, 40, 40, 0, 0, 0, 0]])
+        s.put(key("auv_truth"), AuvState(seq=10**6, t_s=t, n_track=2, track=future).encode())
+        s.put(key("auv_truth"), AuvState(seq=3, t_s=t + 100.0).encode())  # dated far ahead
+        s.put(key("thrust"), ThrustCommand(seq=4_000_000_000, t_s=t, tau_surge_n=900.0).encode())
+        # A buffer the localizer cannot use (16 channels): refused, never reaches Algorithm 1.
+        s.put(
+            key("buffer"),
+            AcqBuffer(
+                seq=9_000_000,
+                t_s=t,
+                n_channels=16,
+                n_samples=500,
+                samples=np.zeros((16, 500), np.float32),
+            ).encode(),
+        )
+
+    intruder = Intruder(attack)
+    rec = run(tmp_path / "attacked", scenario("nominal", duration_s=2.0), intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    doc, _ = metrics_document(scenario("nominal", duration_s=2.0), rec)
+    u = doc["untrusted"]
+    assert u.get("auv_truth", 0) >= 4, u  # acquisition, modem and the harness, both forgeries
+    assert u.get("thrust", 0) >= 1 and u.get("buffer", 0) >= 1, u
+    assert rec.statuses["localizer"]["reject_reasons"].get("seq_window", 0) >= 1
+    # The run is not derailed: the AUV ends where the clean run's AUV ends.
+    sa, sb = build_series(rec.messages), build_series(clean.messages)
+    assert abs(sa["auv_x_m"][-1] - sb["auv_x_m"][-1]) < 0.05
+    assert abs(sa["auv_y_m"][-1] - sb["auv_y_m"][-1]) < 0.05
+    assert doc["complete"] is True
+
+
+def test_reject_reasons_stay_bounded_under_many_distinct_bad_values(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """Thousands of out-of-range thrusts, each with another value: the plant's status keeps
+    one counter per reason code, not one per value."""
+
+    def attack(s: zenoh.Session, k: int) -> None:
+        pub = s.declare_publisher(key("thrust"))
+        for i in range(3000):
+            pub.put(ThrustCommand(seq=i, t_s=k * 0.05, tau_surge_n=2e5 + i).encode())
+        time.sleep(0.5)
+
+    intruder = Intruder(attack, at_tick=5)
+    rec = run(tmp_path / "attacked", scenario("nominal", duration_s=2.0), intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    st = rec.statuses["plant"]
+    assert st["rejected_by_topic"].get("thrust", 0) >= 1000, st["rejected_by_topic"]
+    assert set(st["reject_reasons"]) <= {"malformed", "seq_window", "future_dated"}
+    assert len(st["last_reject"]) < 40
