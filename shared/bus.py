@@ -84,10 +84,23 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     # Detect a frozen peer in about 1 s instead of the 10 s default (ZENOH_NOTES.md).
     c.insert_json5("transport/link/tx/lease", "1000")
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    apply_limits(c)
     if cfg.lowlatency:
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
     return c
+
+
+MAX_MESSAGE_BYTES = 2 << 20
+"""Largest message a session takes in (``transport/link/rx/max_message_size``; Zenoh's
+default is 1 GiB). The largest message of the protocol is a 1 MiB DataChunk; a buffer is
+8-16 kB. A bigger put is dropped by the receiving link (scripts/measure_payload_limit.py)
+instead of holding it while a 50 MB message is reassembled."""
+
+
+def apply_limits(c: zenoh.Config) -> None:
+    """Limits against a hostile or broken peer: the largest message taken in."""
+    c.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
 
 
 def session_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:

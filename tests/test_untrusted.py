@@ -198,3 +198,34 @@ def test_reject_reasons_stay_bounded_under_many_distinct_bad_values(
     assert st["rejected_by_topic"].get("thrust", 0) >= 1000, st["rejected_by_topic"]
     assert set(st["reject_reasons"]) <= {"malformed", "seq_window", "future_dated"}
     assert len(st["last_reject"]) < 40
+
+
+def test_one_oversized_put_does_not_jam_the_run(
+    clean: RunRecord, tmp_path: Path, no_orphans: None
+) -> None:
+    """50 MB with BLOCK on a topic the harness and two services read: every receiving link
+    drops it (shared.bus.MAX_MESSAGE_BYTES) and the run completes unchanged."""
+
+    def attack(s: zenoh.Session, k: int) -> None:
+        big = AuvState(seq=1, t_s=k * 0.05).encode() + bytes(50_000_000)
+        threading.Thread(
+            target=s.put,
+            args=(key("auv_truth"), big),
+            kwargs={"congestion_control": zenoh.CongestionControl.BLOCK},
+            daemon=True,
+        ).start()
+
+    intruder = Intruder(attack)
+    rec = run(tmp_path / "attacked", scenario("nominal", duration_s=2.0), intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    assert rec.ticks == clean.ticks
+    same_series(rec, clean, tmp_path)
+    assert all(st.get("rejected", 0) == 0 for st in rec.statuses.values())  # never delivered
+
+
+def test_receive_limit_is_in_every_session_config() -> None:
+    from shared.bus import MAX_MESSAGE_BYTES
+
+    for mode in ("router", "peer", "client"):
+        c = zenoh_config(BusConfig(mode=mode))  # type: ignore[arg-type]
+        assert int(c.get_json("transport/link/rx/max_message_size")) == MAX_MESSAGE_BYTES
