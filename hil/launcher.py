@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import queue
 import signal
@@ -22,7 +23,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ from shared.names import SERVICES
 from shared.protocol import (
     TOPICS,
     TOPICS_BY_ID,
+    AuvState,
     ClockTick,
     DecodeError,
     Done,
@@ -257,6 +259,19 @@ class Launcher:
 
     def _service_config(self, name: str) -> Any:
         return getattr(self.sc, name)
+
+    def _restart_config(self, name: str) -> Any:
+        """The config of a restarted service: the plant resumes from the last pose recorded
+        (the vehicle does not jump back to its start; it restarts at rest)."""
+        cfg = self._service_config(name)
+        if name != "plant" or not self.recorded["auv_truth"]:
+            return cfg
+        try:
+            last = decode(self.recorded["auv_truth"][-1], AuvState)
+        except DecodeError:
+            return cfg
+        yaw_deg = math.degrees(math.atan2(math.sin(last.psi_rad), math.cos(last.psi_rad)))
+        return replace(cfg, start_x_m=last.x_m, start_y_m=last.y_m, start_yaw_deg=yaw_deg)
 
     def _service_bus(self, locator: str) -> BusConfig:
         """Services are Zenoh peers: they reach the router, learn of each other from it and
@@ -590,7 +605,7 @@ class Launcher:
         path = self.opts.out_dir / "config" / f"{name}.restart{n_restart}.json"
         bus = self._service_bus(self.locator)
         write_service_config(
-            path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
+            path, self._restart_config(name), bus, runtime, to_mapping(self.sc.faults)
         )
         logf = open(self.opts.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115
         self.procs[name] = proc = subprocess.Popen(
@@ -613,6 +628,11 @@ class Launcher:
             if time.monotonic() > deadline:
                 raise RunError(f"{name} did not announce itself after its restart")
             time.sleep(0.01)
+        # Before it gets a tick, let every other service link to it directly (as at the
+        # start): published while its links were still coming up, its first outputs made the
+        # restarted process block in a put on Zenoh's only thread, and the run stalled with
+        # it "not alive" (issue 12).
+        self._wait_mesh()
         self.supervisor.on_restart(name, t_s, k)
         waited = "; the clock waited" if self.sc.clock == "lockstep" else ""
         self._progress(

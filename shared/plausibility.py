@@ -166,12 +166,12 @@ def done_plausible(
         None when it may be used, ``""`` for a repeat of the last accepted tick (ignored), or
         the reject code.
     """
+    if prev_tick is not None and tick == prev_tick:
+        return ""
     if tick > max_tick:
         return "done_future_tick"
     if prev_tick is not None and tick < prev_tick:
         return "done_past_tick"
-    if prev_tick is not None and tick == prev_tick:
-        return ""
     if abs(t_s - tick * dt_s) > 1e-6 * max(1.0, abs(t_s)):
         return "done_inconsistent"
     if prev_counts is not None and prev_tick is not None:

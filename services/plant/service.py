@@ -102,13 +102,17 @@ class PlantService(Service[PlantConfig]):
         self.x = np.array(
             [cfg.start_x_m, cfg.start_y_m, math.radians(cfg.start_yaw_deg), 0.0, 0.0, 0.0]
         )
-        self.t_s = 0.0
-        self.n_steps = 0
+        # A plant restarted in a run (start_tick > 0) starts its integration at that tick,
+        # from the start pose the launcher gives it (the last one recorded): integrating
+        # from t = 0 would publish one track of every 5 ms sub-step since the start, a
+        # message too big to decode that blocked the restarted process (issue 12).
+        self.n_steps = round(runtime.start_tick * runtime.dt_s / cfg.dt_s)
+        self.t_s = self.n_steps * cfg.dt_s
         self.tau = np.zeros(3)
         # Rows [t_s, *x] of the sub-steps since the last publication, as plain tuples.
-        self.track: list[tuple[float, ...]] = [(0.0, *self.x.tolist())]
+        self.track: list[tuple[float, ...]] = [(self.t_s, *self.x.tolist())]
         self._rk4 = rk4_stepper(self.params)
-        self.next_publish_s = 0.0
+        self.next_publish_s = self.t_s
         self.rng = np.random.default_rng([runtime.seed, 2])
         self.commands = 0
         self.trace = new_trace()  # (receive time, fix_seq) of each command, with HIL_TRACE
