@@ -42,7 +42,9 @@ def test_plant_killed_from_outside_is_restarted_and_the_run_completes(
 
     def on_tick(sample: zenoh.Sample) -> None:
         k = decode(sample.payload.to_bytes(), ClockTick).tick
-        if k == 130 and not killed:  # 6.5 s: 1300 sub-steps since t = 0  # not on Zenoh's thread: the query needs it
+        # At 6.5 s: 1300 sub-steps since t = 0. Killed from another thread (the status
+        # query needs Zenoh's thread).
+        if k == 130 and not killed:
             threading.Thread(target=kill_plant, args=(state["s"],), daemon=True).start()
 
     def on_ready(locator: str) -> None:
