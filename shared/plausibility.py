@@ -76,12 +76,21 @@ REJECT_CODES: tuple[str, ...] = (
     "future_dated",
     "track_future",
     "seq_window",
+    "flood",
     "other",
 )
 """Every reason a received message is refused; status counters use these keys only."""
 
 UNTRUSTED_CODES: frozenset[str] = frozenset(REJECT_CODES[4:]) - {"other"}
 """The codes that mean "implausible": counted as untrusted as well as rejected."""
+
+
+INTAKE_RATE_HZ = 1000.0
+"""Messages per second one input (topic, tick or done key) takes in on average: 50 times the
+fastest topic's rate, so a lockstep run at 50x real time still passes; beyond it, a flood."""
+
+INTAKE_BURST = 200
+"""Messages one input may take in at once above :data:`INTAKE_RATE_HZ`."""
 
 
 def reject_code(code: str) -> str:
@@ -259,3 +268,26 @@ class SeqWindow:
         self.first_t_s = t_s
         self._run_seq, self._run_len = -2, 0
         self._copies.clear()
+
+
+@dataclass
+class IntakeGate:
+    """Bounded intake of one input: a token bucket of :data:`INTAKE_BURST` messages refilled
+    at :data:`INTAKE_RATE_HZ` (wall time). A flood beyond it is dropped before it is decoded,
+    so the receive thread stays free for the real inputs and for Zenoh's own keep-alives (a
+    saturated thread let links expire and lose a lockstep done)."""
+
+    rate_hz: float = INTAKE_RATE_HZ
+    burst: float = INTAKE_BURST
+    _tokens: float = INTAKE_BURST
+    _t_last: float | None = None
+
+    def allow(self, now_s: float) -> bool:
+        """True when a message arriving at ``now_s`` (monotonic seconds) may be taken in."""
+        if self._t_last is not None:
+            self._tokens = min(self.burst, self._tokens + (now_s - self._t_last) * self.rate_hz)
+        self._t_last = now_s
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False

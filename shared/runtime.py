@@ -42,6 +42,7 @@ import numpy as np
 from shared.bus import Bus, BusConfig, TopicPublisher
 from shared.config import ConfigError, from_mapping, load_yaml, require
 from shared.plausibility import (
+    IntakeGate,
     SeqWindow,
     beacon_plausible,
     done_plausible,
@@ -209,6 +210,7 @@ class Runner:
         }
         self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
         self._seq: dict[str, SeqWindow] = {n: SeqWindow() for n in service_cls.INPUTS}
+        self._gates: dict[str, IntakeGate] = {}
         for name, count in runtime.taken_base:  # a restarted service rejoining (faults.md)
             if TOPICS[name].id in self._taken:
                 self._taken[TOPICS[name].id] = count
@@ -258,6 +260,12 @@ class Runner:
         """One received message (on Zenoh's receive thread): handle it, then step if ready."""
         if self.stop.is_set():
             return
+        gate = self._gates.get(tag)
+        if gate is None:
+            gate = self._gates[tag] = IntakeGate()
+        if not gate.allow(time.monotonic()):
+            self._drop_flooded(tag)
+            return
         try:
             with self._lock:
                 self._handle(tag, payload)
@@ -266,6 +274,15 @@ class Runner:
         except Exception as exc:  # never let one message end this session's deliveries
             log.exception("%s: failed on a message tagged %r", self.cls.NAME, tag)
             self.bus.reject(tag.lstrip("\x00"), "runtime_error", f"{type(exc).__name__}: {exc}")
+
+    def _drop_flooded(self, tag: str) -> None:
+        """A message beyond its input's intake rate: dropped undecoded and counted. A data
+        message still counts as taken (its producer's done counts it), so a dropped genuine
+        one never stalls lockstep; :meth:`_clamp_taken` forgets the excess after the step."""
+        with self._lock:
+            if tag in TOPICS:
+                self._taken[TOPICS[tag].id] += 1
+            self.bus.reject(tag.lstrip("\x00"), "flood")
 
     def _handle(self, tag: str, payload: bytes) -> None:
         if tag == _TICK_TAG:

@@ -229,3 +229,95 @@ def test_receive_limit_is_in_every_session_config() -> None:
     for mode in ("router", "peer", "client"):
         c = zenoh_config(BusConfig(mode=mode))  # type: ignore[arg-type]
         assert int(c.get_json("transport/link/rx/max_message_size")) == MAX_MESSAGE_BYTES
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+FLOOD = """
+import sys, time
+import numpy as np
+import zenoh
+from shared.bus import BusConfig, zenoh_config
+from shared.protocol import TOPICS, AcqBuffer, ThrustCommand
+locator, t, seconds, n = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+s = zenoh.open(zenoh_config(BusConfig(mode="client", connect=(locator,))))
+pubs = [s.declare_publisher(TOPICS[n].key("hil", "auv1")) for n in ("buffer", "thrust")]
+payloads = [
+    AcqBuffer(
+        seq=7, t_s=t, n_channels=4, n_samples=n, samples=np.ones((4, n), np.float32)
+    ).encode(),
+    ThrustCommand(seq=7, t_s=t, tau_surge_n=500.0).encode(),
+]
+n = 0
+t_end = time.monotonic() + seconds
+while time.monotonic() < t_end:
+    t0 = time.monotonic()
+    for _ in range(100):  # 100 per 10 ms on each key: 10 kHz each
+        for pub, p in zip(pubs, payloads):
+            pub.put(p)
+    n += 200
+    time.sleep(max(0.0, 0.01 - (time.monotonic() - t0)))
+print(n)
+s.close()
+"""
+
+
+def test_a_10khz_flood_neither_stalls_lockstep_nor_grows_memory(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """10 kHz on acq/buffer and on ctrl/thrust for 1.5 s of wall time, from another process
+    on the run's router: the forged messages are refused (most of them undecoded, by the
+    intake gate) and counted, the run completes, and the services' memory does not grow.
+
+    The buffers are small (4 x 8 samples): a flood of full 16 kB buffers at 10 kHz (160 MB/s)
+    saturates the localizer's receive thread on this 2-core machine whatever the service does
+    with them, its links' 1 s lease expires, and lockstep stalls; only --secure (the router's
+    access control) stops that one (docs/security.md)."""
+    import subprocess
+    import sys
+
+    from shared.bus import query_json
+    from shared.names import SERVICES
+    from shared.protocol import status_key
+
+    rss: dict[str, list[int]] = {}
+    sent: list[int] = []
+    locator: list[str] = []
+
+    def flood(s: zenoh.Session, k: int) -> None:
+        def go() -> None:
+            procs = {}
+            for name in SERVICES:
+                for st in query_json(s, status_key(PREFIX, VEHICLE, name), 5.0):
+                    procs[name] = int(st["pid"])
+            before = {n: _rss_kb(p) for n, p in procs.items()}
+            out = subprocess.run(
+                [sys.executable, "-c", FLOOD, locator[0], str(k * 0.05), "1.5", "8"],
+                capture_output=True, text=True, timeout=60, check=True,
+            )
+            sent.append(int(out.stdout.split()[-1]))
+            for n, p in procs.items():
+                rss[n] = [before[n], _rss_kb(p)]
+
+        threading.Thread(target=go, daemon=True).start()
+
+    sc = scenario("nominal", duration_s=6.0)
+    intruder = Intruder(flood, at_tick=10)
+    start = intruder.start
+    intruder_start = lambda loc: (locator.append(loc), start(loc))  # noqa: E731
+    intruder.start = intruder_start  # type: ignore[method-assign]
+    rec = run(tmp_path / "flooded", sc, intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    assert sent and sent[0] >= 10_000, sent
+    doc, _ = metrics_document(sc, rec)
+    assert doc["complete"] is True and rec.ticks == round(6.0 / 0.05) + 1
+    u = doc["untrusted"]
+    assert u.get("buffer", 0) > 1000 and u.get("thrust", 0) > 1000, u
+    assert rss, "the flood did not finish during the run"
+    for name, (before, after) in rss.items():
+        assert after - before < 30_000, (name, before, after)  # kB
