@@ -39,10 +39,10 @@ class ConfigError(ValueError):
         self.errors: list[ConfigError] = errors if errors and len(errors) > 1 else [self]
         loc = f"{where}: " if where else ""
         if len(self.errors) > 1:
-            lines = "\n".join(f"  {e.key or '<root>'}: {e.reason}" for e in self.errors)
+            lines = "\n".join(f"  {e.key + ': ' if e.key else ''}{e.reason}" for e in self.errors)
             super().__init__(f"{loc}{len(self.errors)} errors:\n{lines}")
         else:
-            super().__init__(f"{loc}{key or '<root>'}: {reason}")
+            super().__init__(f"{loc}{key + ': ' if key else ''}{reason}")
 
     @classmethod
     def combine(cls, errors: list[ConfigError]) -> ConfigError:

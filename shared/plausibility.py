@@ -39,7 +39,8 @@ MAX_RUN_S = 86400.0
 """The longest run (``Scenario.duration_s``): a first beacon claiming more is refused."""
 
 MAX_PUTS_PER_TICK = 64
-"""A done may claim at most this many new messages per topic per tick since its last one."""
+"""A done may claim at most this many new messages per topic per tick since the last one
+accepted from that service (the first one is bounded only by its tick)."""
 
 SEQ_BACK_WINDOW = 64
 """A sequence number this far behind the newest one accepted is still taken (a reordered or
@@ -189,10 +190,6 @@ def done_plausible(
             before = prev_counts.get(tid, 0)
             if n < before or n - before > allowed:
                 return "done_counts"
-    else:
-        allowed = MAX_PUTS_PER_TICK * (tick + 1)
-        if any(n > allowed for n in counts.values()):
-            return "done_counts"
     return None
 
 

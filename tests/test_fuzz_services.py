@@ -35,6 +35,7 @@ from shared.bus import Bus, BusConfig, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import FaultSpec
 from shared.names import SERVICES
+from shared.plausibility import UNTRUSTED_CODES
 from shared.protocol import (
     HEADER_SIZE,
     TOPICS,
@@ -271,9 +272,8 @@ def _wait_counts(fl: Fleet, t: Target) -> dict[str, Any]:
         stt = fl.status(t)
         rejected = stt.get("rejected_by_topic", {})
         received = stt.get("received_by_topic", {})
-        done = all(rejected.get(k, 0) >= n for k, n in t.sent_bad.items()) and all(
-            received.get(k, 0) >= n for k, n in t.sent_good.items()
-        )
+        sent = t.sent_bad + t.sent_good
+        done = all(rejected.get(k, 0) + received.get(k, 0) >= n for k, n in sent.items())
         if done or time.monotonic() > deadline:
             return stt
         time.sleep(0.05)
@@ -300,12 +300,17 @@ def test_bad_input_is_rejected_and_counted_and_never_kills(fleet: Fleet, name: s
                 t.sent_by_topic[tag] += 1
         stt = _wait_counts(fleet, t)
         assert t.proc.poll() is None, f"{name} died"
-        assert stt["rejected"] == sum(t.sent_bad.values()), (stt["reject_reasons"], t.sent_bad)
-        assert {k: v for k, v in stt["rejected_by_topic"].items() if v} == {
-            k: v for k, v in t.sent_bad.items() if v
-        }
-        for tag, n in t.sent_good.items():
-            assert stt["received_by_topic"].get(tag, 0) == n, (tag, stt)
+        # Every malformed payload is rejected as such; a decodable one is either taken in or
+        # refused as implausible or unusable (a random seq, a time in the future, a track
+        # out of order: shared/plausibility.py), and counted either way.
+        reasons = stt["reject_reasons"]
+        assert reasons.get("malformed", 0) == sum(t.sent_bad.values()), (reasons, t.sent_bad)
+        assert set(reasons) <= {"malformed", "unusable"} | UNTRUSTED_CODES, reasons
+        rejected, received = stt["rejected_by_topic"], stt["received_by_topic"]
+        for tag, n in (t.sent_bad + t.sent_good).items():
+            assert rejected.get(tag, 0) + received.get(tag, 0) == n, (tag, stt)
+        for tag, n in t.sent_bad.items():
+            assert rejected.get(tag, 0) >= n, (tag, stt)
         assert stt["tick"] == -1  # nothing it was sent made it step
 
     prop()
@@ -321,7 +326,7 @@ def test_after_the_fuzz_each_service_still_steps(fleet: Fleet, name: str) -> Non
         done_key(PREFIX, t.vehicle, name), lambda s: got.append(s.payload.to_bytes())
     )
     try:
-        k = 1
+        k = 0  # the next tick: any other is refused (shared/plausibility.py)
         for up in (*cls.SAME_TICK, *cls.PREV_TICK):
             outs = SERVICE_CLASSES[up].OUTPUTS
             ids = [TOPICS[o].id for o in outs]
@@ -336,17 +341,17 @@ def test_after_the_fuzz_each_service_still_steps(fleet: Fleet, name: str) -> Non
             )
             fleet.put(done_key(PREFIX, t.vehicle, up), done.encode())
         fleet.put(
-            TOPICS["tick"].key(PREFIX, t.vehicle), ClockTick(seq=1, t_s=0.05, tick=k).encode()
+            TOPICS["tick"].key(PREFIX, t.vehicle), ClockTick(seq=1, t_s=k * 0.05, tick=k).encode()
         )
         deadline = time.monotonic() + 15.0
         while not got and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
         sub.undeclare()
-    assert got, f"{name} did not step on tick 1"
-    assert decode(got[0], Done).tick == 1
+    assert got, f"{name} did not step on tick {k}"
+    assert decode(got[0], Done).tick == k
     stt = fleet.status(t)
-    assert stt["tick"] == 1 and t.proc.poll() is None
+    assert stt["tick"] == k and t.proc.poll() is None
     # the step itself may refuse arbitrary input (counted), but the process goes on
     assert json.dumps(stt)
 

@@ -64,7 +64,7 @@ def precheck(args: argparse.Namespace) -> str | None:
         except ConfigError as exc:
             return f"bad scenario: {exc}"
     if args.duration is not None and not 0 < args.duration <= 86400:
-        return f"--duration {args.duration:g}: must be in (0, 86400] s"
+        return f"bad option: --duration {args.duration:g}: duration_s must be in (0, 86400] s"
     if args.wait is not None and args.wait < 0:
         return f"--wait {args.wait:g}: must be >= 0"
     for loc in args.listen:
