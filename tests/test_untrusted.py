@@ -321,3 +321,20 @@ def test_a_10khz_flood_neither_stalls_lockstep_nor_grows_memory(
     assert rss, "the flood did not finish during the run"
     for name, (before, after) in rss.items():
         assert after - before < 30_000, (name, before, after)  # kB
+
+
+def test_a_forged_beacon_cannot_move_realtime_by_1000_s(tmp_path: Path, no_orphans: None) -> None:
+    """Realtime: one time beacon claiming t + 1000 s (it made the plant jump 1000 s, cone 0 %,
+    exit 0): every service refuses it and the run's clock stays where it was."""
+
+    def attack(s: zenoh.Session, k: int) -> None:
+        s.put(key("tick"), ClockTick(seq=k + 1, t_s=1000.0 + k, tick=k + 1000).encode())
+
+    sc = scenario("nominal", duration_s=3.0, clock="realtime")
+    intruder = Intruder(attack, at_tick=1)
+    rec = run(tmp_path / "attacked", sc, intruder)
+    assert intruder.fired.is_set() and not intruder.error
+    doc, _ = metrics_document(sc, rec)
+    assert doc["untrusted"].get("tick", 0) == 6, doc["untrusted"]  # all six take beacons
+    assert max(m.t_s for m in rec.messages["auv_truth"]) < sc.duration_s + 1.0
+    assert doc["complete"] is True

@@ -1,0 +1,81 @@
+"""A run cut short (signal, stall, a missing device, a truncated series) says so: metrics.json
+with "complete": false and the reason, run.json marked finished, a non-zero exit (issue 12)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.results import Series
+from hil.run import completeness
+from tests.conftest import scenario
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_a_truncated_series_is_incomplete() -> None:
+    sc = scenario("nominal", duration_s=45.0)
+    short = Series({"t_s": np.arange(0.0, 14.9, 0.05)})
+    ok, why = completeness(sc, short)
+    assert not ok and "14.85" in why and "45" in why
+    full = Series({"t_s": np.arange(0.0, 45.0 + 1e-9, 0.05)})
+    assert completeness(sc, full) == (True, "")
+
+
+def _read(path: Path) -> dict[str, object]:
+    data = json.loads(path.read_text())
+    assert isinstance(data, dict)
+    return data
+
+
+@pytest.mark.multiproc
+def test_sigterm_leaves_metrics_marked_incomplete(tmp_path: Path, no_orphans: None) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "nominal", "--duration", "60", "--out", str(out)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        # Wait until the clock runs: the services have written their configs and logs.
+        while time.monotonic() < deadline and not (out / "logs" / "modem.log").exists():
+            time.sleep(0.1)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err
+    m = _read(out / "metrics.json")
+    assert m["complete"] is False and "SIGTERM" in str(m["reason"])
+    info = _read(out / "run.json")
+    assert info["finished"] is True and info["complete"] is False and info["pid"] is None
+
+
+@pytest.mark.multiproc
+def test_a_device_that_never_comes_leaves_metrics_marked_incomplete(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "run", "nominal", "--external", "localizer",
+         "--clock", "lockstep", "--wait", "1", "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 1 and "gave up" in proc.stderr
+    m = _read(out / "metrics.json")
+    assert m["complete"] is False and "localizer" in str(m["reason"])
+    assert _read(out / "run.json")["finished"] is True
