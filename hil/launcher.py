@@ -190,7 +190,12 @@ class Launcher:
             mode="router",
             listen=self.opts.listen,
         )
-        self.bus = Bus(cfg, "harness")
+        try:
+            self.bus = Bus(cfg, "harness")
+        except zenoh.ZError as exc:  # e.g. --listen on an address in use or not this host's
+            first = str(exc).split(" at /")[0]
+            where = ", ".join(cfg.listen)
+            raise RunError(f"cannot open the run's router on {where}: {first}") from None
         all_locs = session_locators(self.bus.session)
         locs = [loc for loc in all_locs if "127.0.0.1" in loc] or all_locs
         if not locs:

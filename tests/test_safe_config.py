@@ -144,3 +144,19 @@ def test_bad_command_line_values_get_a_message_not_a_traceback(
     assert proc.returncode == 2, proc.stderr
     assert match in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_listen_address_in_use_gets_a_message(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = hil(
+            "run", "nominal", "--duration", "1", "--quiet", "--out", str(tmp_path / "o"),
+            "--listen", f"tcp/127.0.0.1:{port}", cwd=tmp_path,
+        )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert "cannot open the run's router" in proc.stderr and "Address already in use" in proc.stderr
+    assert "Traceback" not in proc.stderr
