@@ -573,8 +573,8 @@ def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--prefix", default=env("HIL_PREFIX"), help="key prefix [HIL_PREFIX]")
     p.add_argument("--vehicle", default=env("HIL_VEHICLE"), help="vehicle id [HIL_VEHICLE]")
-    seed = env("HIL_SEED")
-    p.add_argument("--seed", type=int, default=int(seed) if seed else None,
+    # A string default goes through type=int too, so a bad HIL_SEED is an argparse error.
+    p.add_argument("--seed", type=int, default=env("HIL_SEED") or None,
                    help="random seed [HIL_SEED]")
     return p.parse_args(argv)
 
