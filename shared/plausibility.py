@@ -28,9 +28,11 @@ FUTURE_BOUND_S = 0.5
 The present is the tick being waited for in lockstep, the wall clock since the epoch in
 realtime; ten control periods leave room for any honest clock offset on loopback or a LAN."""
 
-BEACON_BOUND_S = 0.25
-"""A realtime time beacon may move an established epoch earlier (its minimum-delay filter) by
-at most this much; a beacon that claims a later time than that is refused."""
+BEACON_BOUND_S = 1.5
+"""A realtime time beacon may imply a t = 0 earlier than the one first established by at most
+this much (the minimum-delay filter corrects a first beacon held up by a stall at start-up,
+measured up to ~1 s on a loaded machine); a beacon claiming a later time is refused. Judged
+against the first epoch, so a series of forged beacons cannot walk the clock."""
 
 BEACON_LATE_S = 30.0
 """A beacon this much later than the epoch predicts is not a delayed beacon but a forgery."""
@@ -107,7 +109,8 @@ def beacon_plausible(
     Parameters
     ----------
     epoch_monotonic : float or None
-        ``time.monotonic()`` of t = 0 as established so far; None before the first beacon.
+        ``time.monotonic()`` of t = 0 as first established (by the first beacon, or given);
+        None before the first beacon.
     received_monotonic : float
         ``time.monotonic()`` when the beacon arrived.
     t_s : float

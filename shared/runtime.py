@@ -227,6 +227,9 @@ class Runner:
         self._epoch_from_beacons = self.epoch is None and runtime.start == "first_tick"
         if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
             self.epoch = time.monotonic()
+        # The epoch first established: beacons are bounded against it, not against the
+        # latest estimate, so forged beacons cannot walk t = 0 step by step.
+        self._epoch0 = self.epoch
         # In lockstep a service with same-tick upstreams takes tick k from their done(k) (which
         # cannot exist before the harness issued k), so it does not need the tick itself: four
         # of the six services skip a message per tick, and the tick's fan-out no longer wakes
@@ -349,7 +352,7 @@ class Runner:
             # the others' for the whole run (the acquisition's lag is only 5 ms). A beacon
             # that would move an established epoch by more than a bound is refused.
             now = time.monotonic()
-            code = beacon_plausible(self.epoch, now, tick.t_s)
+            code = beacon_plausible(self._epoch0, now, tick.t_s)
             if code:
                 self.bus.reject("tick", code, f"beacon t_s {tick.t_s!r}")
                 return
@@ -357,6 +360,8 @@ class Runner:
             est = now - tick.t_s
             if self.epoch is None or (self._epoch_from_beacons and est < self.epoch):
                 self.epoch = est
+            if self._epoch0 is None:
+                self._epoch0 = self.epoch
             return
         code = tick_plausible(tick.tick, tick.t_s, self.runtime.dt_s, self._next_tick())
         if code is None and self._tick is not None and tick.tick <= self._tick.tick:

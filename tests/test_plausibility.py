@@ -51,6 +51,7 @@ def test_beacons_cannot_move_an_established_epoch_ahead() -> None:
     assert beacon_plausible(None, 1005.0, 5.0) is None  # the first one sets it
     assert beacon_plausible(None, 1005.0, -3.0) == "beacon_ahead"
     assert beacon_plausible(epoch, 1010.0, 10.0 + BEACON_BOUND_S / 2) is None
+    assert beacon_plausible(epoch, 1010.0, 10.0 + BEACON_BOUND_S * 2) == "beacon_ahead"
     assert beacon_plausible(epoch, 1010.0, 1010.0) == "beacon_ahead"  # t + 1000 s
     assert beacon_plausible(epoch, 1010.0, 9.0) is None  # late by a second: plausible
     assert beacon_plausible(epoch, 1010.0, -500.0) == "beacon_behind"

@@ -110,9 +110,22 @@ def test_epoch_follows_the_fastest_time_beacon(monkeypatch: pytest.MonkeyPatch) 
 def test_a_given_epoch_is_never_moved_by_beacons(
     monkeypatch: pytest.MonkeyPatch, rt: RuntimeConfig
 ) -> None:
-    monkeypatch.setattr(runtime, "Bus", FakeBus)
+    monkeypatch.setattr(runtime, "Bus", _RejectingBus)
     runner = runtime.Runner(_Timed, None, BusConfig(), rt)
     before = runner.epoch
     assert before is not None
     runner._deliver("\x00tick", _beacon(1e6))
     assert runner.epoch == before
+    # ... and one that far ahead is refused and counted (shared/plausibility.py).
+    assert runner.bus.rejects == [("tick", "beacon_ahead")]  # type: ignore[attr-defined]
+
+
+class _RejectingBus(FakeBus):
+    """A FakeBus that records rejects instead of failing on them."""
+
+    def __init__(self, cfg: object, name: str) -> None:
+        super().__init__(cfg, name)
+        self.rejects: list[tuple[str, str]] = []
+
+    def reject(self, topic: str, code: str, detail: str = "") -> None:
+        self.rejects.append((topic, code))

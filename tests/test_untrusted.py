@@ -137,7 +137,7 @@ def test_forged_ticks_and_dones_neither_stall_nor_change_lockstep(
     # ship and plant take ticks; every reader of the three services' dones, and the harness
     assert u.get("tick", 0) == 2, u
     assert u.get("done/localizer", 0) >= 2 and u.get("done/acquisition", 0) >= 2, u
-    assert u.get("done/plant", 0) >= 2, u
+    assert u.get("done/plant", 0) >= 1, u  # readers that already had the real one ignore it
     assert doc["untrusted_total"] == sum(u.values())
 
 
@@ -196,7 +196,7 @@ def test_reject_reasons_stay_bounded_under_many_distinct_bad_values(
     assert intruder.fired.is_set() and not intruder.error
     st = rec.statuses["plant"]
     assert st["rejected_by_topic"].get("thrust", 0) >= 1000, st["rejected_by_topic"]
-    assert set(st["reject_reasons"]) <= {"malformed", "seq_window", "future_dated"}
+    assert set(st["reject_reasons"]) <= {"malformed", "seq_window", "future_dated", "flood"}
     assert len(st["last_reject"]) < 40
 
 

@@ -144,7 +144,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
-        print(f"hil run: {exc or 'interrupted'}; every service has been stopped", file=sys.stderr)
+        why = str(exc) or "interrupted"
+        print(f"hil run: {why}; every service has been stopped", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     except OSError as exc:  # e.g. the output folder vanished or filled up during the run
         print(f"hil run: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
