@@ -54,7 +54,7 @@ from shared.protocol import (
     done_key,
     status_key,
 )
-from shared.runtime import RuntimeConfig, Service, write_service_config
+from shared.runtime import PROXY_DONE_SEQ, RuntimeConfig, Service, write_service_config
 
 log = logging.getLogger(__name__)
 
@@ -552,7 +552,7 @@ class Launcher:
         assert self.bus is not None
         counts = self._last_counts(name)
         done = Done(
-            seq=k,
+            seq=PROXY_DONE_SEQ,  # a stand-in: readers stop waiting for what died in flight
             t_s=t_s,
             tick=k,
             n_topics=len(counts),

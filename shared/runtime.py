@@ -63,6 +63,12 @@ from shared.protocol import (
 log = logging.getLogger(__name__)
 
 C = TypeVar("C")
+PROXY_DONE_SEQ = 0xFFFFFFFF
+"""``seq`` of a Done the launcher publishes for a service that is down (docs/faults.md; a
+service's own Done for tick k has ``seq = k``). Its counts are the last the dead service
+announced; messages it put that died with it in flight will never come, so a reader takes
+them as arrived instead of waiting for them (a SIGKILL between a put and its delivery stalled
+lockstep)."""
 _TICK_TAG = "\x00tick"
 _DONE_TAG = "\x00done:"
 # Which topic ids each service's done may count (the topics it publishes).
@@ -397,6 +403,10 @@ class Runner:
         if code is not None:
             return
         self._done[who] = done
+        if done.seq == PROXY_DONE_SEQ:
+            for tid, count in counts.items():  # what died in flight will not come
+                if tid in self._taken and self._taken[tid] < count:
+                    self._taken[tid] = count
         if self._tick_from_dones:
             self._tick_from_upstream()
 
