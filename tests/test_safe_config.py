@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def alias_bomb() -> str:
-    """494 bytes whose aliases expand to 9^9 (387 million) strings."""
+    """485 bytes (the issue's had 494) whose aliases expand to 9^9 (387 million) strings."""
     lines = ['a0: &a0 ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
     for i in range(1, 9):
         refs = ",".join([f"*a{i - 1}"] * 9)
