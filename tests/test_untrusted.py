@@ -232,7 +232,12 @@ def test_receive_limit_is_in_every_session_config() -> None:
 
 
 def _rss_kb(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    """Resident memory of ``pid``, kB (-1 once it has exited)."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return -1
+    for line in text.splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     return 0
@@ -306,7 +311,9 @@ def test_a_10khz_flood_neither_stalls_lockstep_nor_grows_memory(
 
         threading.Thread(target=go, daemon=True).start()
 
-    sc = scenario("nominal", duration_s=6.0)
+    # Long enough (in simulated time) that the flood (a process start, then 1.5 s of wall
+    # time) ends before the run does, even on a fast quiet machine.
+    sc = scenario("nominal", duration_s=60.0)
     intruder = Intruder(flood, at_tick=10)
     start = intruder.start
     intruder_start = lambda loc: (locator.append(loc), start(loc))  # noqa: E731
@@ -315,11 +322,12 @@ def test_a_10khz_flood_neither_stalls_lockstep_nor_grows_memory(
     assert intruder.fired.is_set() and not intruder.error
     assert sent and sent[0] >= 10_000, sent
     doc, _ = metrics_document(sc, rec)
-    assert doc["complete"] is True and rec.ticks == round(6.0 / 0.05) + 1
+    assert doc["complete"] is True and rec.ticks == round(60.0 / 0.05) + 1
     u = doc["untrusted"]
     assert u.get("buffer", 0) > 1000 and u.get("thrust", 0) > 1000, u
     assert rss, "the flood did not finish during the run"
     for name, (before, after) in rss.items():
+        assert after > 0, f"{name} had exited before the flood ended: the run was too short"
         assert after - before < 30_000, (name, before, after)  # kB
 
 
