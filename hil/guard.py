@@ -77,8 +77,8 @@ class HarnessGuard:
             k_issued,
             dt_s,
         )
-        if code is None and not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
-            code = "done_inconsistent"
+        if not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
+            code = "done_inconsistent"  # even as a repeat: that service never sent it
         return code
 
     def refuse(self, topic: str, code: str) -> None:

@@ -396,7 +396,7 @@ class Runner:
             self._next_tick(),
             self.runtime.dt_s,
         )
-        if code is None and not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
+        if not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
             code = "done_inconsistent"  # it counts topics that service does not publish
         if code:
             self.bus.reject(f"done/{who}", code, f"done tick {done.tick}, counts {counts}")

@@ -137,7 +137,7 @@ def test_forged_ticks_and_dones_neither_stall_nor_change_lockstep(
     # ship and plant take ticks; every reader of the three services' dones, and the harness
     assert u.get("tick", 0) == 2, u
     assert u.get("done/localizer", 0) >= 2 and u.get("done/acquisition", 0) >= 2, u
-    assert u.get("done/plant", 0) >= 1, u  # readers that already had the real one ignore it
+    assert u.get("done/plant", 0) == 5, u  # its four readers and the harness
     assert doc["untrusted_total"] == sum(u.values())
 
 
