@@ -13,6 +13,7 @@ default``) or with Zenoh's default of 1 GiB (``--limit none``). Loopback only.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import threading
 import time
@@ -37,7 +38,7 @@ def main() -> None:
     args = ap.parse_args()
     limit = args.limit == "default"
     router = zenoh.open(_cfg("router", limit, listen=("tcp/127.0.0.1:0",)))
-    loc = [x for x in session_locators(router) if "127.0.0.1" in x][0]
+    loc = next(x for x in session_locators(router) if "127.0.0.1" in x)
     sub_s = zenoh.open(_cfg("peer", limit, connect=(loc,), listen=("tcp/127.0.0.1:0",)))
     pub_s = zenoh.open(_cfg("peer", limit, connect=(loc,), listen=("tcp/127.0.0.1:0",)))
     small_t: list[float] = []
@@ -74,7 +75,7 @@ def main() -> None:
     th.join(2.0)
     def worst_gap(ts: list[float]) -> float | None:
         during = [t for t in ts if t >= t0]
-        gaps = [b - a for a, b in zip(during, during[1:], strict=False)]
+        gaps = [b - a for a, b in itertools.pairwise(during)]
         return round(max(gaps), 3) if gaps else None
 
     print(
