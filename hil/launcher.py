@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import queue
 import shutil
@@ -30,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
+from hil.guard import HarnessGuard
 from hil.scenario import Scenario, service_config
 from services.clock.core import BeaconClock, ClockConfig
 from services.registry import service_classes
@@ -40,6 +42,7 @@ from shared.names import SERVICES
 from shared.protocol import (
     TOPICS,
     TOPICS_BY_ID,
+    AuvState,
     ClockTick,
     DecodeError,
     Done,
@@ -48,7 +51,7 @@ from shared.protocol import (
     done_key,
     status_key,
 )
-from shared.runtime import RuntimeConfig, Service, write_service_config
+from shared.runtime import PROXY_DONE_SEQ, RuntimeConfig, Service, write_service_config
 
 if TYPE_CHECKING:
     from hil.secure import SecureSet
@@ -103,6 +106,8 @@ class RunRecord:
     ticks: int
     router_locator: str
     rejected_by_harness: int = 0
+    # Implausible messages the harness refused (recorded topics, dones), per topic.
+    untrusted_by_harness: dict[str, int] = field(default_factory=dict)
     # Service faults (docs/faults.md): restarts per service, kill/death/restart events, and
     # the last status of each incarnation that was killed (its counters are not lost).
     restarts: dict[str, int] = field(default_factory=dict)
@@ -145,6 +150,8 @@ class Launcher:
         self._tick_pub: TopicPublisher | None = None
         self.secure: SecureSet | None = None
         self.groups = self._check_groups()
+        self._epoch: float | None = None  # realtime: time.monotonic() of t = 0
+        self.guard = HarnessGuard()
 
     def _check_groups(self) -> tuple[tuple[str, ...], ...]:
         """The run's process groups (options, else scenario), checked against the rest."""
@@ -212,7 +219,12 @@ class Launcher:
             listen=self.opts.listen,
             lease_s=self._lease_s(),
         )
-        self.bus = Bus(self._identity_bus(cfg, "harness"), "harness")
+        try:
+            self.bus = Bus(self._identity_bus(cfg, "harness"), "harness")
+        except zenoh.ZError as exc:  # e.g. --listen on an address in use or not this host's
+            first = str(exc).split(" at /")[0]
+            where = ", ".join(cfg.listen)
+            raise RunError(f"cannot open the run's router on {where}: {first}") from None
         all_locs = session_locators(self.bus.session)
         locs = [loc for loc in all_locs if "127.0.0.1" in loc] or all_locs
         if not locs:
@@ -234,7 +246,21 @@ class Launcher:
         return locator
 
     def _on_recorded(self, topic: str, payload: bytes) -> None:
+        """A recorded message (on Zenoh's thread): kept unless it is implausible
+        (shared/plausibility.py), so a flood or a forgery can neither grow the launcher's
+        memory without bound nor enter the metrics unnoticed."""
+        code = self.guard.recorded(topic, payload, self._present_s())
+        if code:
+            self.guard.refuse(topic, code)
+            return
         self.recorded[topic].append(payload)
+
+    def _present_s(self) -> float | None:
+        """The run's present: t of the tick after the one issued (lockstep), the time since
+        the epoch (realtime; None before it)."""
+        if self.sc.clock == "lockstep":
+            return (max(self._k_issued, 0) + 1) * self.sc.dt_s
+        return None if self._epoch is None else time.monotonic() - self._epoch
 
     def _on_done(self, who: str, payload: bytes) -> None:
         """A service's done (on Zenoh's thread). When it completes tick k and the clock may run
@@ -246,7 +272,10 @@ class Launcher:
             return
         with self._clock_lock:
             prev = self.dones[who]
-            if prev is None or d.tick > prev.tick:
+            code = self.guard.done(who, d, prev, self._k_issued, self.sc.dt_s)
+            if code:
+                self.guard.refuse(f"done/{who}", code)
+            if code is None:
                 self.dones[who] = d
             k = self._k_issued
             if k < 0 or any(self._done_tick(s) < k for s in SERVICES):
@@ -295,6 +324,19 @@ class Launcher:
 
     def _service_config(self, name: str) -> Any:
         return service_config(self.sc, name, (self.opts.out_dir / "offload").resolve())
+
+    def _restart_config(self, name: str) -> Any:
+        """The config of a restarted service: the plant resumes from the last pose recorded
+        (the vehicle does not jump back to its start; it restarts at rest)."""
+        cfg = self._service_config(name)
+        if name != "plant" or not self.recorded["auv_truth"]:
+            return cfg
+        try:
+            last = decode(self.recorded["auv_truth"][-1], AuvState)
+        except DecodeError:
+            return cfg
+        yaw_deg = math.degrees(math.atan2(math.sin(last.psi_rad), math.cos(last.psi_rad)))
+        return replace(cfg, start_x_m=last.x_m, start_y_m=last.y_m, start_yaw_deg=yaw_deg)
 
     def _service_bus(self, locator: str) -> BusConfig:
         """Services are Zenoh peers: they reach the router, learn of each other from it and
@@ -639,7 +681,7 @@ class Launcher:
         assert self.bus is not None
         counts = self._last_counts(name)
         done = Done(
-            seq=k,
+            seq=PROXY_DONE_SEQ,  # a stand-in: readers stop waiting for what died in flight
             t_s=t_s,
             tick=k,
             n_topics=len(counts),
@@ -697,7 +739,7 @@ class Launcher:
         path = self.opts.out_dir / "config" / f"{name}.restart{n_restart}.json"
         bus = self._identity_bus(self._service_bus(self.locator), name)
         write_service_config(
-            path, self._service_config(name), bus, runtime, to_mapping(self.sc.faults)
+            path, self._restart_config(name), bus, runtime, to_mapping(self.sc.faults)
         )
         logf = open(self.opts.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115
         self.procs[name] = proc = subprocess.Popen(
@@ -720,6 +762,11 @@ class Launcher:
             if time.monotonic() > deadline:
                 raise RunError(f"{name} did not announce itself after its restart")
             time.sleep(0.01)
+        # Before it gets a tick, let every other service link to it directly (as at the
+        # start): published while its links were still coming up, its first outputs made the
+        # restarted process block in a put on Zenoh's only thread, and the run stalled with
+        # it "not alive" (issue 12).
+        self._wait_mesh()
         self.supervisor.on_restart(name, t_s, k)
         waited = "; the clock waited" if self.sc.clock == "lockstep" else ""
         self._progress(
@@ -813,7 +860,7 @@ class Launcher:
             if self.sc.clock == "lockstep":
                 ticks = self._lockstep(n_ticks)
             else:
-                epoch = time.monotonic()
+                epoch = self._epoch = time.monotonic()
                 ticks = self._realtime(epoch)
             wall = time.monotonic() - t_run0
             # Let the last messages arrive, then ask everyone for their counters.
@@ -858,6 +905,7 @@ class Launcher:
             ticks=ticks,
             router_locator=locator,
             rejected_by_harness=bad,
+            untrusted_by_harness=self.guard.untrusted_by_topic(),
             restarts=dict(self.supervisor.restarts),
             service_events=list(self.supervisor.events),
             retired_statuses=self.retired,

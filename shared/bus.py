@@ -28,6 +28,7 @@ from typing import Any, Literal
 import zenoh
 
 from shared.config import require
+from shared.plausibility import UNTRUSTED_CODES, reject_code
 from shared.protocol import (
     Message,
     Topic,
@@ -96,6 +97,7 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     # dropped a service stopped or starved for longer, with the messages queued for it.
     c.insert_json5("transport/link/tx/lease", str(round(cfg.lease_s * 1000)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    apply_limits(c)
     if cfg.lowlatency:
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
@@ -121,6 +123,18 @@ def secure_zenoh_config(c: zenoh.Config, sec: SecurityConfig) -> None:
         except ValueError as exc:
             raise ValueError(f"--secure: {sec.acl} is not valid JSON: {exc}") from None
         c.insert_json5("access_control", text)
+
+
+MAX_MESSAGE_BYTES = 2 << 20
+"""Largest message a session takes in (``transport/link/rx/max_message_size``; Zenoh's
+default is 1 GiB). The largest message of the protocol is a 1 MiB DataChunk; a buffer is
+8-16 kB. A bigger put is dropped by the receiving link (scripts/measure_payload_limit.py)
+instead of holding it while a 50 MB message is reassembled."""
+
+
+def apply_limits(c: zenoh.Config) -> None:
+    """Limits against a hostile or broken peer: the largest message taken in."""
+    c.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
 
 
 def session_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:
@@ -149,6 +163,7 @@ class Counters:
     received: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
     reject_reasons: Counter[str] = field(default_factory=Counter)
+    untrusted: Counter[str] = field(default_factory=Counter)
     deadline_misses: int = 0
     last_reject: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -165,6 +180,8 @@ class Counters:
             "rejected_by_topic": dict(self.rejected),
             "reject_reasons": dict(self.reject_reasons.most_common(20)),
             "last_reject": self.last_reject,
+            "untrusted": sum(self.untrusted.values()),
+            "untrusted_by_topic": dict(self.untrusted),
             "deadline_misses": self.deadline_misses,
             **self.extra,
         }
@@ -337,15 +354,28 @@ class Bus:
         self._queryables.append(self.session.declare_queryable(key, handler))
 
     # -- rejects ------------------------------------------------------------------------------
-    def reject(self, topic: str, reason: str) -> None:
-        """Count and log (rate-limited) a message that could not be used."""
+    def reject(self, topic: str, code: str, detail: str = "") -> None:
+        """Count a message that could not be used under ``code`` (one of
+        :data:`shared.plausibility.REJECT_CODES`; implausible ones also count as untrusted)
+        and log it, rate-limited, with ``detail`` (the offending value goes only to the log,
+        so an attacker cannot grow the status answer)."""
         c = self.counters
+        code = reject_code(code)
         c.rejected[topic] += 1
-        c.reject_reasons[reason.split(":")[0][:80]] += 1
-        c.last_reject = f"{topic}: {reason}"
+        c.reject_reasons[code] += 1
+        if code in UNTRUSTED_CODES:
+            c.untrusted[topic] += 1
+        c.last_reject = f"{topic}: {code}"
         n = sum(c.rejected.values())
         if n <= 10 or n % 100 == 0:
-            log.warning("%s rejected a message on %s (%d so far): %s", self.name, topic, n, reason)
+            log.warning(
+                "%s rejected a message on %s (%d so far): %s: %s",
+                self.name,
+                topic,
+                n,
+                code,
+                detail[:200],
+            )
 
     def close(self) -> None:
         """Undeclare everything and close the session."""

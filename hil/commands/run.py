@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -14,8 +15,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "run",
         help=COMMANDS["run"],
         description=(
-            "Start an embedded Zenoh router and the six services (ship, plant, acquisition, "
-            "localizer, controller, modem) as separate processes, run SCENARIO, stop them all, "
+            "Start an embedded Zenoh router and the services (ship, plant, acquisition, "
+            "localizer, controller, modem, ship_modem) as separate processes (or in the "
+            "--group processes), run SCENARIO, stop them all, "
             "and write metrics.json, series.csv, figure.png and the logs to --out."
         ),
     )
@@ -129,7 +131,61 @@ def decide_secure(flag: bool | None, listen: tuple[str, ...], keys: Path | None)
     return bool(beyond_loopback(listen)) or keys is not None
 
 
+def precheck(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line before anything heavy is imported, or None.
+
+    The scenario file is parsed here with the safe loader (size, alias and depth limits,
+    ``shared/safe_yaml.py``), so a hostile file is refused in well under a second; the
+    output folder must be creatable and writable; locators must look like ``proto/addr``."""
+    from shared.config import ConfigError, load_yaml
+
+    ref = Path(args.scenario)
+    if ref.suffix or ref.is_file():
+        try:
+            load_yaml(ref)
+        except ConfigError as exc:
+            return f"bad scenario: {exc}"
+    if args.duration is not None and not 0 < args.duration <= 86400:
+        return f"bad option: --duration {args.duration:g}: duration_s must be in (0, 86400] s"
+    if args.wait is not None and args.wait < 0:
+        return f"--wait {args.wait:g}: must be >= 0"
+    for loc in args.listen:
+        proto, sep, addr = loc.partition("/")
+        host, colon, port = addr.rpartition(":")
+        if not (sep and proto in ("tcp", "udp", "tls", "quic") and colon and host):
+            return f"--listen {loc!r}: not a locator like tcp/192.168.1.10:7447"
+        if not port.isdigit() or not 0 <= int(port) <= 65535:
+            return f"--listen {loc!r}: port must be a number in 0..65535"
+    for what, path in (("--out", args.out), ("--record", args.record)):
+        if path is None:
+            continue
+        folder = path if what == "--out" else path.parent
+        problem = _unwritable(folder)
+        if problem:
+            return f"{what} {path}: {problem}"
+    return None
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why ``folder`` cannot be created and written to, or None (it is created)."""
+    import os
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".hil-write-test-")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        return f"cannot write there ({exc.strerror or exc})"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    problem = precheck(args)
+    if problem:
+        print(f"hil run: {problem}", file=sys.stderr)
+        return 2
     from hil.launcher import RunError
     from hil.run import apply_cli, default_out, execute, parse_external, summary_table
     from hil.scenario import load_scenario
@@ -186,6 +242,9 @@ def run(args: argparse.Namespace) -> int:
     if args.clock is None:
         why = f"scenario {sc.name!r}'s clock; --clock to choose"
     print(f"hil run: {sc.name}, {sc.clock} clock ({why})", file=sys.stderr, flush=True)
+    # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
+    # stopped and metrics.json says the run was cut short.
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         doc = execute(
             sc,
@@ -206,9 +265,13 @@ def run(args: argparse.Namespace) -> int:
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("hil run: interrupted; every service has been stopped", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        why = str(exc) or "interrupted"
+        print(f"hil run: {why}; every service has been stopped", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    except OSError as exc:  # e.g. the output folder vanished or filled up during the run
+        print(f"hil run: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     if secure:
         print(f"  --secure: mutual TLS and access control (policy in {out}/acl.json)")
     print(summary_table(doc))
@@ -217,7 +280,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"  every message in {args.record}")
     if args.shadow:
         _print_shadow(out)
+    if not doc.get("complete", True):
+        print(f"hil run: the run is incomplete: {doc.get('reason')}", file=sys.stderr)
+        return 1
     return 0
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM reached the launcher."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise Terminated("terminated by SIGTERM")
 
 
 def _print_shadow(out: Path) -> None:
