@@ -172,6 +172,19 @@ def _cpu_per_sim_s(rec: RunRecord, launcher_cpu_s: float) -> dict[str, float]:
     return out
 
 
+def trace_points(statuses: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
+    """The HIL_TRACE points of the sense-to-actuate chain, by stage, from the services' status."""
+    where = {
+        "acq_pub": ("acquisition", "trace_pub"),
+        "loc_rx": ("localizer", "trace_rx"),
+        "loc_pub": ("localizer", "trace_pub"),
+        "ctrl_rx": ("controller", "trace_rx"),
+        "ctrl_pub": ("controller", "trace_pub"),
+        "plant_rx": ("plant", "trace_rx"),
+    }
+    return {k: statuses.get(name, {}).get(field, []) for k, (name, field) in where.items()}
+
+
 def e2e_from_traces(
     trace_pub: list[tuple[float, int]], trace_rx: list[tuple[float, int]], warmup_s: float
 ) -> dict[str, Any]:
@@ -454,16 +467,8 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
         sc_rt = _scenario(law, "realtime", realtime_s)
         rec, _ = _run(sc_rt, out_dir / f"realtime-{law}", trace=True)
         acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
-        loc, ctrl = rec.statuses.get("localizer", {}), rec.statuses.get("controller", {})
         e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
-        points = {
-            "acq_pub": acq.get("trace_pub", []),
-            "loc_rx": loc.get("trace_rx", []),
-            "loc_pub": loc.get("trace_pub", []),
-            "ctrl_rx": ctrl.get("trace_rx", []),
-            "ctrl_pub": ctrl.get("trace_pub", []),
-            "plant_rx": plant.get("trace_rx", []),
-        }
+        points = trace_points(rec.statuses)
         sfx = "" if law == "pd" else "_mpc"
         lat = e2e["e2e_s"]
         doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
@@ -531,15 +536,7 @@ def _measure_layouts(
         acq, plant = rt.statuses.get("acquisition", {}), rt.statuses.get("plant", {})
         e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
         periods = e2e["periods"]
-        loc, ctrl = rt.statuses.get("localizer", {}), rt.statuses.get("controller", {})
-        points = {
-            "acq_pub": acq.get("trace_pub", []),
-            "loc_rx": loc.get("trace_rx", []),
-            "loc_pub": loc.get("trace_pub", []),
-            "ctrl_rx": ctrl.get("trace_rx", []),
-            "ctrl_pub": ctrl.get("trace_pub", []),
-            "plant_rx": plant.get("trace_rx", []),
-        }
+        points = trace_points(rt.statuses)
         layouts[name] = {
             "rtf_lockstep": rec.sim_s / rec.wall_s,
             "wall_lockstep_s": rec.wall_s,
