@@ -424,15 +424,28 @@ class ShadowSet:
 
         return cb
 
-    def settle(self, quiet_s: float = 0.5, limit_s: float = 5.0) -> None:
-        """Wait until nothing new has come for ``quiet_s`` (the twins catch up)."""
+    def settle(self, stuck_s: float = 5.0, limit_s: float = 60.0) -> None:
+        """Wait until every twin has put as many messages on each topic as its device (the
+        twins catch up: on a loaded machine they lag), or until nothing new has come for
+        ``stuck_s`` (a twin that will not catch up), or ``limit_s`` at most."""
         end = time.monotonic() + limit_s
         last, since = -1, time.monotonic()
         while time.monotonic() < end:
-            n = len(self.raw)
+            with self._lock:
+                n = len(self.raw)
+                counts: dict[tuple[str, str], int] = {}
+                for who, topic, _ in self.raw:
+                    counts[who, topic] = counts.get((who, topic), 0) + 1
+            behind = [
+                t
+                for (who, t), c in counts.items()
+                if who == "device" and counts.get(("twin", t), 0) < c
+            ]
+            if not behind:
+                return
             if n != last:
                 last, since = n, time.monotonic()
-            elif time.monotonic() - since >= quiet_s:
+            elif time.monotonic() - since >= stuck_s:
                 return
             time.sleep(0.05)
 

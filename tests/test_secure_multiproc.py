@@ -330,17 +330,25 @@ def test_zenohd_config_from_hil_keys_makes_a_secure_router(tmp_path: Path) -> No
             assert telemetry, (tmp_path / "ship.log").read_text()
         finally:
             stop(proc)
-        # Without the keys the same service cannot even start its session.
+        # Without the keys the same service cannot even open its session: it keeps retrying
+        # (a router may not be up yet, as in compose) and nothing of it reaches the router.
         plain = {**env, "HIL_KEYS": "", "HIL_CONNECT": "tcp/" + locator.split("/", 1)[1]}
-        out = subprocess.run(
-            [sys.executable, "-m", "services.ship"],
-            env=plain,
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-        )
-        assert out.returncode != 0 and "cannot start" in out.stderr, out.stderr
+        heard = len(telemetry)
+        plain_log = tmp_path / "ship-plain.log"
+        with open(plain_log, "wb") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "services.ship"],
+                env=plain,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+            )
+        try:
+            assert _wait_for(lambda: "cannot open a client session" in plain_log.read_text(), 60)
+            assert proc.poll() is None, plain_log.read_text()
+            assert len(telemetry) == heard
+        finally:
+            stop(proc)
     finally:
         for s in reversed(sessions):
             s.close()

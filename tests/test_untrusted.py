@@ -22,6 +22,7 @@ from hil.launcher import RunOptions, RunRecord, run_scenario
 from hil.results import build_series, write_series_csv
 from hil.run import metrics_document
 from shared.bus import BusConfig, zenoh_config
+from shared.names import SERVICES
 from shared.protocol import (
     TOPICS,
     AcqBuffer,
@@ -343,6 +344,6 @@ def test_a_forged_beacon_cannot_move_realtime_by_1000_s(tmp_path: Path, no_orpha
     rec = run(tmp_path / "attacked", sc, intruder)
     assert intruder.fired.is_set() and not intruder.error
     doc, _ = metrics_document(sc, rec)
-    assert doc["untrusted"].get("tick", 0) == 6, doc["untrusted"]  # all six take beacons
+    assert doc["untrusted"].get("tick", 0) == len(SERVICES), doc["untrusted"]  # all take beacons
     assert max(m.t_s for m in rec.messages["auv_truth"]) < sc.duration_s + 1.0
     assert doc["complete"] is True
