@@ -455,7 +455,10 @@ def plot_sweep(
         ax.set_ylabel(LABELS.get(m, m))
         ax.set_title(LABELS.get(m, m))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        else:  # no run gave this metric (e.g. t_a where the AUV never reached the cone)
+            ax.text(0.5, 0.5, "no value in any run", ha="center", transform=ax.transAxes)
     fig.suptitle("mean over seeds, bars: min-max", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
