@@ -121,6 +121,19 @@ class ShadowRunner(Runner):
         self.bus.counters.received[tag] += 1
         self._held[tag].append(msg)
 
+    def _next_tick(self) -> int:
+        """The tick the run issues next: a twin lags the run, so ticks are taken as k+1 of
+        the latest tick it accepted from the harness, not of the one it steps next."""
+        if self._tick is None:
+            return super()._next_tick()
+        return max(super()._next_tick(), self._tick.tick + 1)
+
+    def _done_bound(self) -> int:
+        """No bound ahead: nobody waits for a twin, so the run's dones may arrive any number
+        of ticks before the twin gets there (over other links than its ticks). Refusing them
+        as from the future stalled the twin; its outputs go to shadow keys nobody reads."""
+        return 2**31 - 1
+
     def _lockstep_advance(self) -> None:
         """Step every tick in turn: the Runner keeps only the latest tick (a service the
         barrier waits for cannot fall behind), a twin that has must not skip any."""

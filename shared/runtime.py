@@ -354,6 +354,11 @@ class Runner:
         """The lockstep tick this service steps next."""
         return max(self._stepped + 1, self.runtime.start_tick)
 
+    def _done_bound(self) -> int:
+        """The latest tick a done may be for: the tick this service steps next (a service the
+        barrier waits for is never more than that behind its producers)."""
+        return self._next_tick()
+
     def _implausible(self, tag: str, msg: Message) -> str | None:
         """Reject code of a decoded input that cannot be genuine or cannot be used, or None."""
         present = self._present_s()
@@ -414,7 +419,7 @@ class Runner:
             counts,
             None if prev is None else prev.tick,
             None if prev is None else prev.counts(),
-            self._next_tick(),
+            self._done_bound(),
             self.runtime.dt_s,
         )
         if not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
