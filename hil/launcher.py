@@ -146,6 +146,7 @@ class Launcher:
         self._clock_lock = threading.Lock()
         self._clock_evt = threading.Event()
         self._k_issued = -1
+        self._k_next = -1  # lockstep: the tick being prepared (faults), see _lockstep
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
         self.secure: SecureSet | None = None
@@ -272,7 +273,8 @@ class Launcher:
             return
         with self._clock_lock:
             prev = self.dones[who]
-            code = self.guard.done(who, d, prev, self._k_issued, self.sc.dt_s)
+            bound = max(self._k_issued, self._k_next)
+            code = self.guard.done(who, d, prev, bound, self.sc.dt_s)
             if code:
                 self.guard.refuse(f"done/{who}", code)
             if code is None:
@@ -539,6 +541,10 @@ class Launcher:
                 break
             if not pending and not (auto and k >= 0):
                 t_next = (k + 1) * dt
+                with self._clock_lock:
+                    # From here a done for k+1 is genuine: the proxy dones published before
+                    # the tick, and the services that step on them (not on the tick).
+                    self._k_next = k + 1
                 self._supervise_lockstep(k + 1, t_next)
                 with self._clock_lock:
                     if auto:
