@@ -17,7 +17,7 @@ from collections import Counter
 
 from shared.plausibility import (
     SeqWindow,
-    done_plausible,
+    done_code,
     future_dated,
     track_plausible,
 )
@@ -25,10 +25,6 @@ from shared.protocol import HEADER, MAGIC, TOPICS, DecodeError, Done, decode
 
 log = logging.getLogger(__name__)
 
-_OUTPUT_IDS: dict[str, frozenset[int]] = {
-    who: frozenset(t.id for t in TOPICS.values() if t.publisher == who)
-    for who in {t.publisher for t in TOPICS.values()}
-}
 
 
 class HarnessGuard:
@@ -67,19 +63,7 @@ class HarnessGuard:
 
     def done(self, who: str, d: Done, prev: Done | None, k_issued: int, dt_s: float) -> str | None:
         """Reject code of a done from ``who`` (``""``: a harmless repeat), or None to use it."""
-        counts = d.counts()
-        code = done_plausible(
-            d.tick,
-            d.t_s,
-            counts,
-            None if prev is None else prev.tick,
-            None if prev is None else prev.counts(),
-            k_issued,
-            dt_s,
-        )
-        if not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
-            code = "done_inconsistent"  # even as a repeat: that service never sent it
-        return code
+        return done_code(who, d, prev, k_issued, dt_s)
 
     def refuse(self, topic: str, code: str) -> None:
         """Count one refused message (logged, rate-limited)."""

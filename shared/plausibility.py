@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -291,3 +292,35 @@ class IntakeGate:
             self._tokens -= 1.0
             return True
         return False
+
+
+def _output_ids() -> dict[str, frozenset[int]]:
+    from shared.protocol import TOPICS
+
+    return {
+        who: frozenset(t.id for t in TOPICS.values() if t.publisher == who)
+        for who in {t.publisher for t in TOPICS.values()}
+    }
+
+
+OUTPUT_IDS: dict[str, frozenset[int]] = _output_ids()
+"""Which topic ids each publisher's done may count (the topics it publishes)."""
+
+
+def done_code(who: str, done: Any, prev: Any, max_tick: int, dt_s: float) -> str | None:
+    """:func:`done_plausible` for a decoded Done from ``who`` (``prev``: the last one accepted
+    from it, or None), plus: it counts only topics ``who`` publishes. The one check that both
+    the services (shared/runtime.py) and the harness (hil/guard.py) apply."""
+    counts = done.counts()
+    code = done_plausible(
+        done.tick,
+        done.t_s,
+        counts,
+        None if prev is None else prev.tick,
+        None if prev is None else prev.counts(),
+        max_tick,
+        dt_s,
+    )
+    if not set(counts) <= OUTPUT_IDS.get(who, frozenset()):
+        code = "done_inconsistent"  # even as a repeat: that service never sent it
+    return code

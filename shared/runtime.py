@@ -46,7 +46,7 @@ from shared.plausibility import (
     IntakeGate,
     SeqWindow,
     beacon_plausible,
-    done_plausible,
+    done_code,
     future_dated,
     tick_plausible,
     track_plausible,
@@ -72,11 +72,6 @@ them as arrived instead of waiting for them (a SIGKILL between a put and its del
 lockstep)."""
 _TICK_TAG = "\x00tick"
 _DONE_TAG = "\x00done:"
-# Which topic ids each service's done may count (the topics it publishes).
-_OUTPUT_IDS: dict[str, frozenset[int]] = {
-    who: frozenset(t.id for t in TOPICS.values() if t.publisher == who)
-    for who in {t.publisher for t in TOPICS.values()}
-}
 
 
 TRACE_ENV = "HIL_TRACE"
@@ -413,17 +408,7 @@ class Runner:
             return
         prev = self._done[who]
         counts = done.counts()
-        code = done_plausible(
-            done.tick,
-            done.t_s,
-            counts,
-            None if prev is None else prev.tick,
-            None if prev is None else prev.counts(),
-            self._done_bound(),
-            self.runtime.dt_s,
-        )
-        if not set(counts) <= _OUTPUT_IDS.get(who, frozenset()):
-            code = "done_inconsistent"  # it counts topics that service does not publish
+        code = done_code(who, done, prev, self._done_bound(), self.runtime.dt_s)
         if code:
             self.bus.reject(f"done/{who}", code, f"done tick {done.tick}, counts {counts}")
         if code is not None:

@@ -73,6 +73,14 @@ class Deployment:
         path = self.log_dir / f"{name}.log"
         return path.read_text(errors="replace") if path.exists() else ""
 
+    def wait_log(self, name: str, text: str, timeout_s: float = 60.0) -> None:
+        """Wait until ``name``'s log says ``text`` (AssertionError, with every log, if a piece
+        died or ``timeout_s`` passed first)."""
+        deadline = time.monotonic() + timeout_s
+        while text not in self.log(name):
+            assert time.monotonic() < deadline and not self.dead(), self.logs_tail()
+            time.sleep(0.05)
+
     def dead(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 

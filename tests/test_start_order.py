@@ -65,10 +65,7 @@ def test_any_start_order_closes_the_loop(
             time.sleep(gap)
             dep.start(name)
         # The router is up once it says so; the watcher joins it as a client.
-        deadline = time.monotonic() + 60.0
-        while "router up" not in dep.log("router"):
-            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
-            time.sleep(0.05)
+        dep.wait_log("router", "router up")
         watch = LinkWatch(endpoint)
         try:
             t_up = watch.wait_closed(150.0, dep)
@@ -118,10 +115,7 @@ def test_clock_master_restart_keeps_the_epoch(tmp_path: Path, no_orphans: None) 
     with deployment(tmp_path / "logs", endpoint, env) as dep:
         for name in PIECES:
             dep.start(name)
-        deadline = time.monotonic() + 60.0
-        while "router up" not in dep.log("router"):
-            assert time.monotonic() < deadline and not dep.dead(), dep.logs_tail()
-            time.sleep(0.05)
+        dep.wait_log("router", "router up")
         watch = LinkWatch(endpoint)
         try:
             watch.wait_closed(150.0, dep)
