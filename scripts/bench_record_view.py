@@ -18,11 +18,13 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from hil.foxglove_view import ViewBuilder, geometry_from_scenario, planned_events
-from hil.launcher import RunOptions, run_scenario
-from hil.record import Recorder, recording_run
-from hil.run import apply_cli
-from hil.scenario import load_scenario
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.scenario import apply_cli, load_scenario
+from hil.observe.foxglove.convert import ViewBuilder
+from hil.observe.foxglove.events import planned_events
+from hil.observe.foxglove.scene import geometry_from_scenario
+from hil.observe.recorder import Recorder, recording_run
 
 
 def one(sc: Any, out: Path, mode: str) -> dict[str, Any]:

@@ -20,10 +20,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.launcher import RunOptions, run_scenario
-from hil.results import write_series_csv
-from hil.run import apply_cli, metrics_document
-from hil.scenario import load_scenario
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.scenario import apply_cli, load_scenario
+from hil.results.document import metrics_document
+from hil.results.series import write_series_csv
 from shared.names import SERVICES
 
 

@@ -47,7 +47,6 @@ if TYPE_CHECKING:
     import zenoh
 
     from shared.bus import Bus
-    from shared.runtime import RuntimeConfig
 
 log = logging.getLogger(__name__)
 
@@ -597,18 +596,22 @@ class FaultEngine:
         query.reply(query.key_expr, json.dumps(reply).encode())
 
 
-def install_faults(bus: Bus, faults: Mapping[str, Any], runtime: RuntimeConfig) -> FaultEngine:
+def install_faults(
+    bus: Bus, faults: Mapping[str, Any], seed: int, incarnation: int
+) -> FaultEngine:
     """Put a :class:`FaultEngine` between ``bus``'s publishers and Zenoh (``service_main``).
 
     Every outgoing message then goes through :meth:`FaultEngine.impair` (a pass-through for a
     topic without impairments), the runtime's flushes release delayed ones, the status answer
-    gains ``faults`` counters, and the control queryable serves ``hil fault``.
+    gains ``faults`` counters, and the control queryable serves ``hil fault``. ``seed`` is the
+    run's seed and ``incarnation`` the tick a restarted service rejoined at (0 for the first
+    incarnation; ``RuntimeConfig.start_tick``), so each incarnation draws its own faults.
     """
     spec = parse_spec(faults, f"{bus.name} config")
     engine = FaultEngine(
         spec,
-        seed=runtime.seed,
-        incarnation=runtime.start_tick,
+        seed=seed,
+        incarnation=incarnation,
         now=lambda: bus.now_s,
         service=bus.name,
     )

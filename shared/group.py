@@ -288,7 +288,7 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
             if m.faults:
                 from shared.faults import install_faults
 
-                install_faults(gbus, m.faults, m.runtime)
+                install_faults(gbus, m.faults, m.runtime.seed, m.runtime.start_tick)
             runners.append(Runner(m.cls, m.service, bus_cfg, m.runtime, bus=gbus, lock=group.lock))
     except Exception as exc:
         print(f"group {label}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -703,7 +703,7 @@ def service_main(
         if faults:
             from shared.faults import install_faults
 
-            install_faults(bus, faults, runtime)
+            install_faults(bus, faults, runtime.seed, runtime.start_tick)
         if bus_setup is not None:
             bus_setup(bus)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.scenario import Scenario, load_scenario
+from hil.harness.scenario import Scenario, load_scenario
 
 
 def _descendants() -> set[int]:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.bench import CONTEXT_KEYS, KEYS, e2e_from_traces, e2e_stages, table
+from hil.studies.bench import CONTEXT_KEYS, KEYS, e2e_from_traces, e2e_stages, table
 
 
 def test_e2e_from_traces_pairs_buffers_and_commands() -> None:

@@ -17,8 +17,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from hil.check import Expect, check_buffers, check_topic, clock_mode
-from hil.record import ENCODING
+from hil.bringup.form import Expect, check_buffers, check_topic, clock_mode
+from hil.observe.mcap import ENCODING
 from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.protocol import TOPICS, AcqBuffer, ClockTick, decode
 from tests.bringup_util import REPO, device, hil_cmd, start_hil, stop, wait_run_json, wait_text

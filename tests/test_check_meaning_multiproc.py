@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.record import read_mcap
+from hil.observe.mcap import read_mcap
 from shared.protocol import Done, decode
 from tests.bringup_util import REPO, device, run_hil, start_hil, stop, wait_run_json
 

@@ -110,7 +110,7 @@ def test_bezier_ship_is_followed() -> None:
 
 def test_bezier_ship_metrics_report_t_a_and_t_b() -> None:
     """The Section IV metrics on this loop, with the cone of the optical model itself."""
-    from hil.metrics import cone_arrival_time, established_time, time_in_cone_fraction
+    from hil.results.metrics import cone_arrival_time, established_time, time_in_cone_fraction
     from services.modem.core import OpticalLinkConfig, solve_cone
 
     cone = solve_cone(OpticalLinkConfig())

@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from hil import compare as compare_lib
 from hil.cli import main
-from hil.run import METRIC_KEYS
+from hil.results.document import METRIC_KEYS
+from hil.studies import compare as compare_lib
 from tests.conftest import scenario
 
 DURATION_S = 12.0

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.meaning import AcqTolerances, LocTolerances, replay_service
-from hil.scenario import Scenario
+from hil.bringup.meaning import AcqTolerances, LocTolerances, replay_service
+from hil.harness.scenario import Scenario
 from services.acquisition.core import (
     DEFAULT_HYDROPHONES_M,
     AcousticChannelConfig,
@@ -158,7 +158,7 @@ def test_track_columns_name_what_the_services_put_there() -> None:
 
 
 def _launcher_run_json_keys() -> set[str]:
-    tree = ast.parse((REPO / "hil" / "launcher.py").read_text(encoding="utf-8"))
+    tree = ast.parse((REPO / "hil" / "harness" / "launcher.py").read_text(encoding="utf-8"))
     for node in ast.walk(tree):
         if (
             isinstance(node, ast.Call)
@@ -168,7 +168,7 @@ def _launcher_run_json_keys() -> set[str]:
             and isinstance(node.args[1], ast.Dict)
         ):
             return {str(k.value) for k in node.args[1].keys if isinstance(k, ast.Constant)}
-    raise AssertionError("hil/launcher.py writes no run.json dict")
+    raise AssertionError("hil/harness/launcher.py writes no run.json dict")
 
 
 def test_run_json_keys_are_documented() -> None:

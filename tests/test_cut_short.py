@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.results import Series
-from hil.run import completeness
+from hil.results.document import completeness
+from hil.results.series import Series
 from tests.conftest import scenario
 
 REPO = Path(__file__).resolve().parent.parent

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.echo import build_message, format_block, format_json, key_matches, resolve_key
-from hil.record import write_messages
+from hil.observe.echo import build_message, format_block, format_json, key_matches, resolve_key
+from hil.observe.mcap import write_messages
 from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.protocol import TOPICS, AcqBuffer, DataChunk, Fix, ThrustCommand, decode
 from tests.bringup_util import REPO, hil_cmd, run_hil

@@ -3,7 +3,7 @@
 The device's own publishing code runs (``Device.publish``, with its Zenoh publisher replaced by
 a list), in its ``fixed`` geometry: the ship at a fixed place in the AUV's body frame, the AUV
 still at the origin. The payloads are decoded as the wire format and judged by
-``hil.meaning.check_acquisition`` against that truth.
+``hil.bringup.meaning.check_acquisition`` against that truth.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.meaning import Observed, check_acquisition
-from hil.scenario import Scenario
+from hil.bringup.meaning import Observed, check_acquisition
+from hil.harness.scenario import Scenario
 from shared.protocol import AcqBuffer, AuvState, BeaconParams, Message, ShipState, decode
 
 DEVICE = Path(__file__).resolve().parent.parent / "examples" / "external_daq.py"

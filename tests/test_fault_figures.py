@@ -11,11 +11,12 @@ import matplotlib
 import numpy as np
 import pytest
 
-from hil.compare import duration_note, summary_text
-from hil.results import SERIES_COLUMNS, Series, fault_marks, mark_faults, plot_runs
-from hil.run import summary_table
-from hil.scenario import load_scenario
-from hil.sweep import plot_sweep
+from hil.harness.scenario import load_scenario
+from hil.results.figures import fault_marks, mark_faults, plot_runs
+from hil.results.series import SERIES_COLUMNS, Series
+from hil.results.summary import summary_table
+from hil.studies.compare import duration_note, summary_text
+from hil.studies.sweep import plot_sweep
 from shared.protocol import ControlMode
 
 matplotlib.use("Agg")

@@ -16,11 +16,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.fault import request
-from hil.launcher import RunOptions, run_scenario
-from hil.results import Series, read_series_csv
-from hil.run import execute, metrics_document
-from hil.scenario import Scenario, load_scenario
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.scenario import Scenario, load_scenario
+from hil.observe.fault import request
+from hil.results.document import metrics_document
+from hil.results.series import Series, read_series_csv
+from hil.studies.run import execute
 from services.modem.core import solve_cone
 from shared.faults import parse_spec
 from shared.names import SERVICES

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.fault import parse_assignments, render
-from hil.scenario import Scenario, load_scenario
-from hil.sweep import Point, build_grid, set_path, split_values, summarize, summary_markdown
+from hil.harness.scenario import Scenario, load_scenario
+from hil.observe.fault import parse_assignments, render
+from hil.studies.sweep import Point, build_grid, set_path, split_values, summarize, summary_markdown
 from services.controller.service import ControllerConfig, ControllerService
 from services.localizer.service import LocalizerService, LocalizerServiceConfig
 from shared.config import ConfigError, from_mapping

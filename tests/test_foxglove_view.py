@@ -19,22 +19,18 @@ from foxglove.messages import Color
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from hil.foxglove_view import (
-    CH_EVENTS,
-    CH_SCENE,
-    CHANNELS,
-    ViewBuilder,
-    ViewDecodeError,
+from hil.harness.scenario import load_scenario
+from hil.observe.foxglove.channels import CH_EVENTS, CH_SCENE, CHANNELS, ViewMessage
+from hil.observe.foxglove.convert import ViewBuilder, view_of
+from hil.observe.foxglove.decode import ViewDecodeError, decode_view
+from hil.observe.foxglove.events import planned_events
+from hil.observe.foxglove.scene import (
     ViewGeometry,
-    ViewMessage,
     bitrate_color,
     covariance_ellipse,
-    decode_view,
     geometry_from_scenario,
-    planned_events,
 )
-from hil.record import ENCODING, view_of
-from hil.scenario import load_scenario
+from hil.observe.mcap import ENCODING
 from shared.protocol import (
     TOPICS,
     AcqBuffer,
@@ -264,11 +260,11 @@ def _fields_of(ch: Any) -> set[str]:
 
 
 def test_layout_file_is_current_and_names_existing_fields() -> None:
-    from hil.foxglove_layout import app_layout, layout_json
+    from hil.observe.foxglove.layout import app_layout, layout_json
 
     path = Path(__file__).resolve().parent.parent / "docs" / "foxglove_layout.json"
     assert path.read_text(encoding="utf-8") == layout_json(), (
-        "regenerate: python -m hil.foxglove_layout > docs/foxglove_layout.json"
+        "regenerate: python -m hil.observe.foxglove.layout > docs/foxglove_layout.json"
     )
     by_topic = {c.topic: c for c in CHANNELS}
     cfg = app_layout()["configById"]

@@ -30,7 +30,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.launcher import SERVICE_CLASSES
+from hil.harness.dones import SERVICE_CLASSES
 from shared.bus import Bus, BusConfig, query_json, session_locators
 from shared.config import to_mapping
 from shared.faults import FaultSpec

@@ -1,4 +1,4 @@
-"""The in-process reference (hil.inproc) against real lockstep runs over Zenoh.
+"""The in-process reference (hil.harness.inproc) against real lockstep runs over Zenoh.
 
 The same scenario and seed give the same series, bit for bit: the reference calls the same
 service code in the lockstep order with the services' own random streams
@@ -14,11 +14,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.inproc import LOCKSTEP_ORDER, run_inproc
-from hil.launcher import RECORDED, RunOptions, run_scenario
-from hil.results import SERIES_COLUMNS, build_series
-from hil.run import apply_cli
-from hil.scenario import Scenario, load_scenario
+from hil.harness.inproc import LOCKSTEP_ORDER, run_inproc
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.run_record import RECORDED
+from hil.harness.scenario import Scenario, apply_cli, load_scenario
+from hil.results.series import SERIES_COLUMNS, build_series
 from shared.names import SERVICES
 
 

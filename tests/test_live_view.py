@@ -18,7 +18,8 @@ from typing import Any
 import pytest
 import websockets
 
-from hil.foxglove_view import CHANNELS, decode_view
+from hil.observe.foxglove.channels import CHANNELS
+from hil.observe.foxglove.decode import decode_view
 from tests.bringup_util import start_hil, stop, wait_run_json, wait_text
 
 SUBPROTOCOL = "foxglove.sdk.v1"

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.inproc import run_inproc
-from hil.launcher import RunError, RunOptions, run_scenario
-from hil.results import SERIES_COLUMNS, build_series
-from hil.run import apply_cli
-from hil.scenario import load_scenario
+from hil.harness.inproc import run_inproc
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunError, RunOptions
+from hil.harness.scenario import apply_cli, load_scenario
+from hil.results.series import SERIES_COLUMNS, build_series
 from tests.conftest import service_pids
 
 

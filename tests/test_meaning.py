@@ -11,8 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.check import Check
-from hil.meaning import (
+from hil.bringup.form import Check
+from hil.bringup.meaning import (
     Observed,
     Wiring,
     candidate_wirings,
@@ -27,7 +27,7 @@ from hil.meaning import (
     replay_service,
     truth_of,
 )
-from hil.scenario import Scenario
+from hil.harness.scenario import Scenario
 from services.acquisition.core import (
     DEFAULT_HYDROPHONES_M,
     AcousticChannelConfig,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.metrics import (
+from hil.results.metrics import (
     bits_delivered,
     cone_arrival_time,
     established_time,

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from hil import models as models_lib
 from hil.commands import models as models_cmd
+from hil.results import models as models_lib
 
 KEYS = {
     "lambert_m",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.monitor import KeyStats, health_warnings
+from hil.observe.monitor import KeyStats, health_warnings
 from shared.protocol import AcqBuffer, Fix
 
 

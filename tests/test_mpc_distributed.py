@@ -15,10 +15,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.launcher import RunOptions, RunRecord, run_scenario
-from hil.results import Series
-from hil.run import metrics_document
-from hil.scenario import Scenario, builtin_path, load_scenario
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.run_record import RunRecord
+from hil.harness.scenario import Scenario, builtin_path, load_scenario
+from hil.results.document import metrics_document
+from hil.results.series import Series
 from services.controller.service import ControllerConfig
 from shared.protocol import ControlMode
 from tests.conftest import scenario

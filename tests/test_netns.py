@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.netns import NetnsLab, unavailable
+from hil.harness.netns import NetnsLab, unavailable
 from tests.bringup_util import DEVICE, hil_cmd, wait_run_json
 from tests.deploy_util import deployment
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.check import check_acks
-from hil.inproc import run_inproc
-from hil.scenario import load_scenario, service_config
+from hil.bringup.form import check_acks
+from hil.harness.inproc import run_inproc
+from hil.harness.scenario import load_scenario, service_config
 from services.modem.arq import KIND_SYNTHETIC, FrameOut
 from services.modem.offload import (
     OffloadConfig,

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.run import execute
+from hil.studies.run import execute
 from services.modem.offload import OffloadConfig
 from shared.faults import parse_spec
 from tests.conftest import scenario

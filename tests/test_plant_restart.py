@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from hil.launcher import RunOptions, run_scenario
-from hil.run import metrics_document
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.results.document import metrics_document
 from shared.bus import BusConfig, query_json, zenoh_config
 from shared.faults import FaultSpec, ServiceFault
 from shared.protocol import TOPICS, ClockTick, decode, status_key

@@ -12,10 +12,11 @@ from typing import Any
 
 import pytest
 
-from hil.launcher import RunError, RunOptions, run_scenario
-from hil.record import read_mcap
-from hil.run import apply_cli, execute
-from hil.scenario import Scenario, load_scenario, normalize_groups
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunError, RunOptions
+from hil.harness.scenario import Scenario, apply_cli, load_scenario, normalize_groups
+from hil.observe.mcap import read_mcap
+from hil.studies.run import execute
 from shared.config import ConfigError, from_mapping
 from shared.group import GroupLock, LocalLinks
 from shared.names import SERVICES
@@ -136,7 +137,7 @@ def test_run_refuses_bad_groups_and_prefix_before_starting(
 def test_group_entry_point_refuses_bad_arguments(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from hil.launcher import SERVICE_CLASSES
+    from hil.harness.dones import SERVICE_CLASSES
     from shared.group import group_main
 
     assert group_main(SERVICE_CLASSES, ["localizer"]) == 2

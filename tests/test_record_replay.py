@@ -14,14 +14,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from hil.record import (
-    ENCODING,
-    compare_messages,
-    compare_recordings,
-    read_mcap,
-    write_messages,
-)
-from hil.replay import schedule_by_tick
+from hil.observe.diff import compare_messages, compare_recordings
+from hil.observe.mcap import ENCODING, read_mcap, write_messages
+from hil.observe.replay import schedule_by_tick
 from shared.protocol import AcqBuffer, Done, Fix, decode
 from tests.bringup_util import run_hil
 

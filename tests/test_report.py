@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from hil.record import write_messages
-from hil.report import ReportError, report
-from hil.run import execute
+from hil.observe.mcap import write_messages
+from hil.results.report import ReportError, report
+from hil.studies.run import execute
 from tests.bringup_util import run_hil
 from tests.conftest import scenario
 
@@ -63,8 +63,8 @@ def test_report_names_what_is_missing(tmp_path: Path) -> None:
 
 
 def test_clock_of_a_recording_without_metadata_is_inferred(tmp_path: Path) -> None:
-    from hil.record import read_mcap
-    from hil.report import recorded_clock, scenario_for
+    from hil.observe.mcap import read_mcap
+    from hil.results.report import recorded_clock, scenario_for
     from shared.protocol import ClockTick, Done
 
     path = tmp_path / "rt.mcap"

@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.launcher import RunError, RunOptions, run_scenario
-from hil.results import read_series_csv
-from hil.run import METRIC_KEYS, execute
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunError, RunOptions
+from hil.results.document import METRIC_KEYS
+from hil.results.series import read_series_csv
+from hil.studies.run import execute
 from shared.bus import BusConfig, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import TOPICS, AcqBuffer, Fix
@@ -194,7 +196,7 @@ def test_subscribers_reject_malformed_messages_and_go_on(tmp_path: Path,
     rec = run_scenario(sc, RunOptions(out_dir=tmp_path / "bad", progress=False,
                                       on_ready=inject))
     assert rec.ticks == 81  # the run went on to the end
-    from hil.launcher import SERVICE_CLASSES
+    from hil.harness.dones import SERVICE_CLASSES
 
     for name, cls in SERVICE_CLASSES.items():
         st = rec.statuses[name]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.scenario import load_scenario
+from hil.harness.scenario import load_scenario
 from shared.config import ConfigError, load_yaml
 from shared.safe_yaml import MAX_BYTES
 

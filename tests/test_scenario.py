@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.scenario import BUILTIN, Scenario, load_scenario
+from hil.harness.scenario import BUILTIN, Scenario, load_scenario
 from shared.config import ConfigError, from_mapping, to_mapping
 from shared.names import SERVICES
 

@@ -23,11 +23,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.keys import init_keys
-from hil.launcher import RunOptions, run_scenario
-from hil.results import write_series_csv
-from hil.run import metrics_document
-from hil.secure import policy_for
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.results.document import metrics_document
+from hil.results.series import write_series_csv
+from hil.trust.keys import init_keys
+from hil.trust.secure import policy_for
 from shared.bus import BusConfig, session_locators, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import TOPICS, ClockTick, Done, ShipTelemetry, ThrustCommand, done_key
@@ -415,8 +416,8 @@ def test_hil_run_secure_record_joins_with_the_record_identity(
 ) -> None:
     """`hil run --secure --record`: the recorder takes its certificate from run.json and holds
     every message the run's publishers put (the recorder is a read-only tool identity)."""
-    from hil.record import read_mcap
-    from hil.run import execute
+    from hil.observe.mcap import read_mcap
+    from hil.studies.run import execute
 
     out, mcap = tmp_path / "run", tmp_path / "run.mcap"
     doc = execute(scenario("nominal", duration_s=3.0), out, progress=False, record=mcap,

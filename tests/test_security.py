@@ -11,9 +11,9 @@ import pytest
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from hil.keys import KeysError, add_key, cert_common_name, init_keys, require_identity
-from hil.launcher import SERVICE_CLASSES
-from hil.secure import policy_for, prepare, service_specs
+from hil.harness.dones import SERVICE_CLASSES
+from hil.trust.keys import KeysError, add_key, cert_common_name, init_keys, require_identity
+from hil.trust.secure import policy_for, prepare, service_specs
 from shared.bus import BusConfig
 from shared.config import ConfigError, from_mapping
 from shared.names import SERVICES

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.scenario import load_scenario
-from hil.sweep import sweep
+from hil.harness.scenario import load_scenario
+from hil.studies.sweep import sweep
 
 
 def _rows(path: Path) -> list[dict[str, str]]:

@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.launcher import RunOptions, RunRecord, run_scenario
-from hil.results import build_series, write_series_csv
-from hil.run import metrics_document
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.run_record import RunRecord
+from hil.results.document import metrics_document
+from hil.results.series import build_series, write_series_csv
 from shared.bus import BusConfig, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import (

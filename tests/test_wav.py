@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from scipy.io import wavfile
 
-from hil.record import read_mcap
-from hil.run import execute
+from hil.observe.mcap import read_mcap
+from hil.studies.run import execute
 from services.acquisition.core import AcousticChannelConfig, BeaconParams, synthesize_buffer
 from services.acquisition.service import AcquisitionConfig, AcquisitionService
 from services.acquisition.wav import WavError, WavSource, load_wav, pcm_to_float

@@ -1,8 +1,10 @@
-"""One module per ``hil`` verb, imported only when that verb runs.
+"""commands: the ``hil`` command line, one module per verb, imported only when that verb runs.
 
 Each module defines ``add_parser(sub)`` (argparse only: no numpy, no Zenoh) and ``run(args)``,
-which imports the harness library it needs from :mod:`hil` when it is called. The table below
-is what ``hil --help`` lists without importing any of them.
+which imports what it needs from the rooms below when it is called. The table below is what
+``hil --help`` lists without importing any of them.
+
+May import: every room of ``hil`` (it is the top one, under ``hil.cli``), ``services``, ``shared``.
 """
 
 from __future__ import annotations

@@ -31,9 +31,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.bench import measure, table
-    from hil.launcher import RunError
-    from hil.run import default_out
+    from hil.harness.options import RunError
+    from hil.harness.run_dir import default_out
+    from hil.studies.bench import measure, table
 
     out = args.out or default_out("bench")
     try:

@@ -12,7 +12,7 @@ from hil.commands.common import add_target_args
 from shared.names import SERVICES
 
 if TYPE_CHECKING:
-    from hil.check import Check
+    from hil.bringup.form import Check
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -71,7 +71,7 @@ def _report(name: str, checks: list[Check]) -> int:
 
 
 def _offline(args: argparse.Namespace) -> int:
-    from hil.check_offline import check_recording
+    from hil.bringup.offline import check_recording
 
     path: Path = args.recording
     if not path.is_file():
@@ -89,8 +89,9 @@ def _offline(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.recording is not None:
         return _offline(args)
-    from hil.check import Expect, expect_from_run, run_check
-    from hil.join import JoinError, open_session, resolve_target
+    from hil.bringup.form import Expect, expect_from_run
+    from hil.bringup.live import run_check
+    from hil.harness.join import JoinError, open_session, resolve_target
 
     try:
         target = resolve_target(args, "check")

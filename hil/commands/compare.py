@@ -37,10 +37,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.compare import compare, summary_text
-    from hil.launcher import RunError
-    from hil.run import apply_cli, default_out
-    from hil.scenario import load_scenario
+    from hil.harness.options import RunError
+    from hil.harness.run_dir import default_out
+    from hil.harness.scenario import apply_cli, load_scenario
+    from hil.studies.compare import compare, summary_text
 
     try:
         sc = apply_cli(load_scenario(args.scenario), None, None, args.seed, args.duration)

@@ -36,7 +36,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.echo import format_block, format_json, recorded, resolve_key
+    from hil.observe.echo import format_block, format_json, recorded, resolve_key
 
     fmt = format_json if args.json else format_block
     if args.count is not None and args.count < 1:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.recording.exists():
             print(f"hil echo: no such recording: {args.recording}", file=sys.stderr)
             return 2
-        from hil.record import read_mcap
+        from hil.observe.mcap import read_mcap
 
         rec = read_mcap(args.recording)  # its run metadata names the prefix and vehicle
         expr = resolve_key(
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _live(args: argparse.Namespace, fmt: object) -> int:
-    from hil.echo import resolve_key
-    from hil.join import JoinError, open_session, resolve_target
+    from hil.harness.join import JoinError, open_session, resolve_target
+    from hil.observe.echo import resolve_key
 
     try:
         target = resolve_target(args, "echo")

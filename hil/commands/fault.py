@@ -59,8 +59,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.fault import FaultCommandError, locate, parse_assignments, render, request
-    from hil.join import JoinError, read_run_json, target_security
+    from hil.harness.join import JoinError, read_run_json, target_security
+    from hil.observe.fault import FaultCommandError, locate, parse_assignments, render, request
     from shared.config import ConfigError, from_mapping
     from shared.faults import Impairment, topic_name
     from shared.security import as_tls

@@ -58,8 +58,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _write_policies(keys_dir: Path, prefix: str, vehicle: str) -> None:
     """acl.json (for HIL_KEYS / --keys sessions) and zenohd.json5 (the same policy for a
     zenohd router that mounts the folder at /keys, as compose.yaml does)."""
-    from hil.keys import KeysError
-    from hil.secure import policy_for, router_config, write_policy
+    from hil.trust.keys import KeysError
+    from hil.trust.secure import policy_for, router_config, write_policy
 
     acl = policy_for(keys_dir, prefix, vehicle)
     write_policy(keys_dir / "acl.json", acl)
@@ -69,8 +69,8 @@ def _write_policies(keys_dir: Path, prefix: str, vehicle: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.keys import KeysError, add_key, init_keys
-    from hil.secure import policy_for
+    from hil.trust.keys import KeysError, add_key, init_keys
+    from hil.trust.secure import policy_for
 
     op = args.keys_op
     if op is None:

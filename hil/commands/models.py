@@ -11,7 +11,7 @@ from hil.commands import COMMANDS
 
 def run(args: argparse.Namespace) -> int:
     """Print the derived constants (one JSON line with ``--json``, else a table); return 0."""
-    from hil.models import derived_constants, format_table
+    from hil.results.models import derived_constants, format_table
 
     constants = derived_constants()
     if getattr(args, "json", False):

@@ -35,8 +35,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.join import JoinError, open_session, resolve_target
-    from hil.monitor import Monitor, render
+    from hil.harness.join import JoinError, open_session, resolve_target
+    from hil.observe.monitor import Monitor, render
 
     try:
         target = resolve_target(args)

@@ -34,8 +34,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.echo import build_message, topic_for
-    from hil.join import JoinError, open_session, resolve_target
+    from hil.harness.join import JoinError, open_session, resolve_target
+    from hil.observe.echo import build_message, topic_for
     from shared.protocol import TOPICS
 
     topic = topic_for(args.key)

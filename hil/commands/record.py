@@ -38,9 +38,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.join import JoinError, resolve_target
-    from hil.record import Recorder
-    from hil.view import builder_for_run_dir
+    from hil.harness.join import JoinError, resolve_target
+    from hil.observe.foxglove.live import builder_for_run_dir
+    from hil.observe.recorder import Recorder
 
     try:
         target = resolve_target(args, "record")

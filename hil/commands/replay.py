@@ -34,10 +34,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.launcher import RunError, dump_json
-    from hil.record import compare_recordings, diff_table, read_mcap
-    from hil.replay import Replayer, scenario_of
-    from hil.run import default_out, execute
+    from hil.harness.options import RunError
+    from hil.harness.run_dir import default_out, dump_json
+    from hil.observe.diff import compare_recordings, diff_table
+    from hil.observe.mcap import read_mcap
+    from hil.observe.replay import Replayer, scenario_of
+    from hil.studies.run import execute
     from shared.config import ConfigError
 
     try:

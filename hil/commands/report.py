@@ -32,8 +32,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.report import ReportError, report
-    from hil.run import summary_table
+    from hil.results.report import ReportError, report
+    from hil.results.summary import summary_table
     from shared.config import ConfigError
 
     try:

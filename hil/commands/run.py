@@ -186,9 +186,11 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"hil run: {problem}", file=sys.stderr)
         return 2
-    from hil.launcher import RunError
-    from hil.run import apply_cli, default_out, execute, parse_external, summary_table
-    from hil.scenario import load_scenario
+    from hil.harness.options import RunError, parse_external
+    from hil.harness.run_dir import default_out
+    from hil.harness.scenario import apply_cli, load_scenario
+    from hil.results.summary import summary_table
+    from hil.studies.run import execute
     from shared.config import ConfigError
 
     try:
@@ -218,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     groups = None
     if args.group:
-        from hil.scenario import normalize_groups
+        from hil.harness.scenario import normalize_groups
 
         try:
             groups = normalize_groups([g.split(",") for g in args.group])
@@ -297,7 +299,7 @@ def _terminated(signum: int, frame: object) -> None:
 def _print_shadow(out: Path) -> None:
     import json
 
-    from hil.shadow import summary_lines
+    from hil.bringup.shadow import summary_lines
 
     try:
         report = json.loads((out / "shadow.json").read_text(encoding="utf-8"))

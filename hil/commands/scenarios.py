@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.scenario import BUILTIN, load_scenario
+    from hil.harness.scenario import BUILTIN, load_scenario
 
     rows = []
     for name in BUILTIN:

@@ -58,8 +58,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.scenario import load_scenario
-    from hil.sweep import DEFAULT_METRICS, build_grid, parse_set, sweep
+    from hil.harness.scenario import load_scenario
+    from hil.studies.sweep import DEFAULT_METRICS, build_grid, parse_set, sweep
     from shared.config import ConfigError
 
     try:
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         build_grid(base, sets, laws, [seed0], args.duration)  # validate before anything runs
         run_args: list[str] = []
         if args.group:
-            from hil.scenario import normalize_groups
+            from hil.harness.scenario import normalize_groups
 
             normalize_groups([g.split(",") for g in args.group])  # refuse bad names now
             for g in args.group:

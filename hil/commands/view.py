@@ -34,8 +34,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.join import JoinError, open_session, resolve_target
-    from hil.view import LiveView, builder_for_run_dir
+    from hil.harness.join import JoinError, open_session, resolve_target
+    from hil.observe.foxglove.live import LiveView, builder_for_run_dir
 
     try:
         target = resolve_target(args)

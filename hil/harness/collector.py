@@ -1,0 +1,81 @@
+"""What the harness takes in for the metrics: the recorded topics (:data:`RECORDED`).
+
+Each message is taken in on Zenoh's receive thread (no thread to wake per message) and kept
+as it came, unless it is implausible (``shared/plausibility.py``, :class:`HarnessGuard`): a
+flood or a forgery can then neither grow the launcher's memory without bound nor enter the
+metrics unnoticed. The payloads are decoded once, when the run is over (:meth:`messages`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from hil.harness.run_record import RECORDED
+from hil.trust.guard import HarnessGuard
+from shared.bus import Bus
+from shared.protocol import TOPICS, TOPICS_BY_ID, AuvState, DecodeError, Done, decode
+
+
+class Collector:
+    """The recorded payloads of one run, per topic name.
+
+    Parameters
+    ----------
+    guard : HarnessGuard
+        The launcher's plausibility checks and refusal counts.
+    present_s : callable
+        The run's present, s (None before realtime's epoch), to judge message times by.
+    """
+
+    def __init__(self, guard: HarnessGuard, present_s: Callable[[], float | None]) -> None:
+        self.guard = guard
+        self.present_s = present_s
+        self.recorded: dict[str, list[bytes]] = {t: [] for t in RECORDED}
+
+    def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
+        """Take in every recorded topic of the run on ``bus`` (the router's session)."""
+        for name in RECORDED:
+            bus.subscribe_direct(TOPICS[name].key(prefix, vehicle), name, self._on_recorded)
+
+    def _on_recorded(self, topic: str, payload: bytes) -> None:
+        code = self.guard.recorded(topic, payload, self.present_s())
+        if code:
+            self.guard.refuse(topic, code)
+            return
+        self.recorded[topic].append(payload)
+
+    def complete(self, dones: Iterable[Done | None]) -> bool:
+        """True when every recorded message the services say they put (their last
+        ``dones``) has arrived."""
+        for d in dones:
+            if d is None:
+                continue
+            for tid, count in d.counts().items():
+                name = TOPICS_BY_ID[tid].name
+                if name in self.recorded and len(self.recorded[name]) < count:
+                    return False
+        return True
+
+    def last_auv_state(self) -> AuvState | None:
+        """The last AUV state recorded (a restarted plant resumes from it), if it decodes."""
+        if not self.recorded["auv_truth"]:
+            return None
+        try:
+            return decode(self.recorded["auv_truth"][-1], AuvState)
+        except DecodeError:
+            return None
+
+    def messages(self) -> tuple[dict[str, list[Any]], int]:
+        """Every recorded payload decoded, per topic, and how many did not decode."""
+        messages: dict[str, list[Any]] = {}
+        bad = 0
+        for name, payloads in self.recorded.items():
+            out = []
+            for p in payloads:
+                try:
+                    out.append(decode(p, TOPICS[name].message))
+                except DecodeError:
+                    bad += 1
+            messages[name] = out
+        return messages, bad

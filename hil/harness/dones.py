@@ -1,0 +1,41 @@
+"""The last ``Done`` of each service: where the lockstep clock, the supervisor and the end of
+the run read how far each service has gone and how much it has put on the wire."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from services.registry import service_classes
+from shared.names import SERVICES
+from shared.protocol import TOPICS, Done
+from shared.runtime import Service
+
+SERVICE_CLASSES: dict[str, type[Service[Any]]] = service_classes()
+"""Every service's class (topics, upstreams), in :data:`shared.names.SERVICES` order."""
+
+
+class DoneBoard:
+    """The last accepted done of every service; :attr:`lock` guards it and the clock's state
+    (done callbacks come on Zenoh's thread)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.dones: dict[str, Done | None] = {s: None for s in SERVICES}
+
+    def tick_of(self, name: str) -> int:
+        """The tick of ``name``'s last done (-1: none yet)."""
+        d = self.dones[name]
+        return -1 if d is None else d.tick
+
+    def counts_of(self, name: str) -> dict[int, int]:
+        """Per topic id, how many messages ``name`` had put by its last done (zeros before
+        its first)."""
+        d = self.dones[name]
+        if d is not None:
+            return d.counts()
+        return {TOPICS[t].id: 0 for t in SERVICE_CLASSES[name].OUTPUTS}
+
+    def pending(self, k: int) -> list[str]:
+        """The services without a done for tick ``k`` (caller holds :attr:`lock`)."""
+        return [s for s in SERVICES if self.tick_of(s) < k] if k >= 0 else []

@@ -1,0 +1,259 @@
+"""`hil run`'s engine: one run of a scenario, from the router's start to the last status.
+
+The launcher is the run's only fixed point. It puts together the harness's pieces, each in
+its own module:
+
+1. the keys of a secure run (:mod:`hil.trust.secure`);
+2. the embedded Zenoh router, and who is alive on it (:mod:`hil.harness.router`);
+3. ``OUT/run.json``, through which tools and devices join (:mod:`hil.harness.run_dir`);
+4. one process per service or group (:mod:`hil.harness.spawner`);
+5. the clock: lockstep (:mod:`hil.harness.lockstep`) or realtime (:mod:`hil.harness.realtime`),
+   with the service faults carried out around it (:mod:`hil.harness.supervision`);
+6. what the harness records for the metrics (:mod:`hil.harness.collector`), and each
+   service's status at the end (:mod:`hil.harness.status`).
+
+Every child gets a death signal tied to the launcher, and the launcher stops them all on any
+exit path (end of run, Ctrl-C, a crashed service, a stalled service, an exception), so no
+process of the run is left behind. The result is a :class:`~hil.harness.run_record.RunRecord`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from typing import TYPE_CHECKING, Any
+
+from hil.harness.collector import Collector
+from hil.harness.dones import DoneBoard
+from hil.harness.lockstep import LockstepClock
+from hil.harness.options import Progress, RunError, RunOptions
+from hil.harness.realtime import run_realtime
+from hil.harness.router import Router
+from hil.harness.run_dir import dump_json, log_tail
+from hil.harness.run_record import RunRecord
+from hil.harness.scenario import Scenario
+from hil.harness.spawner import Spawner, check_groups, lease_s
+from hil.harness.status import collect_status, wait_mesh
+from hil.harness.supervision import Supervision
+from hil.trust.guard import HarnessGuard
+from shared.bus import BusConfig
+from shared.names import SERVICES
+
+if TYPE_CHECKING:
+    from hil.trust.secure import SecureSet
+
+log = logging.getLogger(__name__)
+
+
+class Launcher:
+    """One run: see the module docstring. Use :meth:`run`, which always cleans up."""
+
+    def __init__(self, scenario: Scenario, opts: RunOptions) -> None:
+        self.sc = scenario
+        self.opts = opts
+        self.progress = Progress(opts.progress)
+        self.guard = HarnessGuard()
+        self.groups = check_groups(scenario, opts, lambda n: n in scenario.faults.services)
+        self.secure: SecureSet | None = None
+        self.board = DoneBoard()
+        self._epoch: float | None = None  # realtime: time.monotonic() of t = 0
+        self.clock = LockstepClock(
+            scenario,
+            self.board,
+            self.guard,
+            self._not_alive,
+            lambda name: log_tail(opts.out_dir, name),
+            self.progress,
+        )
+        self.collector = Collector(self.guard, self._present_s)
+        self.router: Router | None = None
+        self.spawner = Spawner(scenario, opts, self.groups, self._identity)
+
+    # -- the pieces' glue ---------------------------------------------------------------------
+    def _present_s(self) -> float | None:
+        """The run's present: t of the tick after the one issued (lockstep), the time since
+        the epoch (realtime; None before it)."""
+        if self.sc.clock == "lockstep":
+            return self.clock.present_s()
+        return None if self._epoch is None else time.monotonic() - self._epoch
+
+    def _not_alive(self, names: Any) -> list[str]:
+        assert self.router is not None
+        return self.router.not_alive(names)
+
+    def _identity(self, bus: BusConfig, name: str) -> BusConfig:
+        """``bus`` as identity ``name`` of a secure run; unchanged without --secure."""
+        if self.secure is None:
+            return bus
+        from hil.trust.secure import identity_bus
+
+        return identity_bus(self.secure, bus, name)
+
+    def _prepare_security(self) -> None:
+        """--secure: the run's keys and access-control file (hil/trust/secure.py)."""
+        from hil.trust.keys import KeysError
+        from hil.trust.secure import prepare, service_specs
+
+        try:
+            self.secure = prepare(
+                self.opts.out_dir,
+                service_specs(),
+                self.opts.prefix,
+                self.opts.vehicle,
+                self.opts.keys_dir,
+                self.opts.listen,
+            )
+        except KeysError as exc:
+            raise RunError(f"--secure: {exc}") from None
+
+    def _open_router(self) -> Router:
+        cfg = BusConfig(
+            prefix=self.opts.prefix,
+            vehicle=self.opts.vehicle,
+            mode="router",
+            listen=self.opts.listen,
+            lease_s=lease_s(self.sc),
+        )
+        router = Router(self._identity(cfg, "harness"))
+        # Recorded messages and dones are taken in on Zenoh's thread (no thread to wake per
+        # message); in lockstep the last done of a tick issues the next one from there.
+        self.collector.subscribe(router.bus, self.opts.prefix, self.opts.vehicle)
+        self.clock.subscribe(router.bus, self.opts.prefix, self.opts.vehicle)
+        return router
+
+    def _join_hint(self) -> str:
+        if self.secure is None:
+            return ""
+        return f" with its certificate from {self.secure.keys_dir}, docs/security.md"
+
+    def _secure_info(self) -> dict[str, Any]:
+        """What run.json says about --secure: the tools join with a certificate from ``keys``
+        and enforce the policy in ``acl`` (docs/security.md)."""
+        if self.secure is None:
+            return {"secure": False}
+        return {
+            "secure": True,
+            "keys": str(self.secure.keys_dir.resolve()),
+            "acl": str(self.secure.acl.resolve()),
+            "ephemeral_keys": self.secure.ephemeral,
+        }
+
+    # -- the run ------------------------------------------------------------------------------
+    def _start(self, router: Router, supervision: Supervision) -> None:
+        """Spawn the services, wait until every one is alive and linked to every other."""
+        locator = router.locator
+        # For devices and tools that join the run (hil monitor/check/record, a DAQ).
+        dump_json(
+            self.opts.out_dir / "run.json",
+            {
+                "locator": locator,
+                "prefix": self.opts.prefix,
+                "vehicle": self.opts.vehicle,
+                "clock": self.sc.clock,
+                "external": list(self.opts.external),
+                "pid": os.getpid(),
+                **self._secure_info(),
+            },
+        )
+        self.spawner.spawn_all(locator, 0.0)
+        self.progress(
+            f"started {len(self.spawner.procs)} services ({self.sc.clock} clock) on {locator}"
+            + "".join(f"; {'+'.join(g)} in one process" for g in self.groups)
+            + (
+                f"; waiting for external {', '.join(self.opts.external)}"
+                if self.opts.external
+                else ""
+            )
+        )
+        router.wait_alive(
+            SERVICES,
+            self.opts.external,
+            self.opts.startup_timeout_s,
+            self.opts.wait_external_s,
+            lambda: supervision.raise_if_dead("while starting"),
+            self.progress,
+            self._join_hint(),
+        )
+        wait_mesh(
+            router.bus.session,
+            self.opts.prefix,
+            self.opts.vehicle,
+            self.spawner.procs,
+            lambda: supervision.raise_if_dead("while starting"),
+        )
+
+    def _clock(self, router: Router, supervision: Supervision) -> int:
+        """Run the scenario's clock to its end; returns the ticks issued."""
+        n_ticks = round(self.sc.duration_s / self.sc.dt_s)
+        if self.sc.clock == "lockstep":
+            return self.clock.run(router.bus, n_ticks, supervision)
+        epoch = self._epoch = time.monotonic()
+        return run_realtime(self.sc, router, supervision, epoch, self.progress)
+
+    def _settle(self, router: Router) -> None:
+        """Let the last messages arrive (everything the last dones count, at most 2 s)."""
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end and not self.collector.complete(self.board.dones.values()):
+            router.drain(0.02)
+        if self.sc.clock == "realtime":
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                router.drain(0.02)
+
+    def run(self) -> RunRecord:
+        """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
+        self.opts.out_dir.mkdir(parents=True, exist_ok=True)
+        # The offload journals of an earlier run in this directory are not this run's.
+        shutil.rmtree(self.opts.out_dir / "offload", ignore_errors=True)
+        try:
+            if self.opts.secure:
+                self._prepare_security()
+            router = self.router = self._open_router()
+            supervision = Supervision(
+                self.sc, self.opts, self.spawner, router, self.board, self.collector,
+                self.progress,
+            )  # fmt: skip
+            self._start(router, supervision)
+            if self.opts.on_ready is not None:
+                self.opts.on_ready(router.locator)
+            t_run0 = time.monotonic()
+            ticks = self._clock(router, supervision)
+            wall = time.monotonic() - t_run0
+            self._settle(router)
+            statuses = collect_status(router.bus.session, self.opts.prefix, self.opts.vehicle)
+            if self.opts.before_stop is not None:
+                self.opts.before_stop()
+            while router.drain(0.0) is not None:
+                pass
+            pids = {n: p.pid for n, p in self.spawner.procs.items()}
+            for n, st in statuses.items():
+                pids.setdefault(n, int(st.get("pid", 0)))
+        finally:
+            self.spawner.stop_all()
+            if self.router is not None:
+                try:
+                    self.router.close()
+                except Exception as exc:  # closing must never mask the run's own error
+                    log.warning("closing the router session failed: %s", exc)
+        messages, bad = self.collector.messages()
+        return RunRecord(
+            messages=messages,
+            statuses=statuses,
+            pids=pids,
+            wall_s=wall,
+            sim_s=self.sc.duration_s,
+            ticks=ticks,
+            router_locator=router.locator,
+            rejected_by_harness=bad,
+            untrusted_by_harness=self.guard.untrusted_by_topic(),
+            restarts=dict(supervision.supervisor.restarts),
+            service_events=list(supervision.supervisor.events),
+            retired_statuses=supervision.retired,
+        )
+
+
+def run_scenario(scenario: Scenario, opts: RunOptions) -> RunRecord:
+    """Run ``scenario`` with ``opts`` (see :class:`Launcher`)."""
+    return Launcher(scenario, opts).run()

@@ -1,0 +1,65 @@
+"""How a run is launched (:class:`RunOptions`), and the error a run stops with (:class:`RunError`).
+
+What to simulate is the :class:`~hil.harness.scenario.Scenario`; these options say where the
+run's folder is, which services are outside devices, how the processes are laid out and how
+the tools around the run (recorder, live view, shadow twins) hook into it.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared.names import SERVICES
+
+
+class RunError(RuntimeError):
+    """The run could not complete; the message says which service and why."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to launch (not what to simulate: that is the :class:`Scenario`)."""
+
+    out_dir: Path
+    external: tuple[str, ...] = ()
+    wait_external_s: float | None = None
+    progress: bool = True
+    startup_timeout_s: float = 30.0
+    prefix: str = "hil"
+    vehicle: str = "auv1"
+    python: str = sys.executable
+    service_env: dict[str, str] = field(default_factory=dict)
+    on_ready: Callable[[str], None] | None = None
+    # Where the embedded router listens (a lab network adds the host's own lab address).
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    # Called after the services' status is collected, before anything is stopped.
+    before_stop: Callable[[], None] | None = None
+    # --secure (docs/security.md): mutual TLS and access control on every link; keys_dir is
+    # an enrolled key folder (None: an ephemeral set in out_dir/keys).
+    secure: bool = False
+    keys_dir: Path | None = None
+    # Process groups (`hil run --group`): None takes the scenario's `processes.groups`.
+    groups: tuple[tuple[str, ...], ...] | None = None
+
+
+def parse_external(text: str | None) -> tuple[str, ...]:
+    """``acquisition,modem`` -> ("acquisition", "modem"); raises ValueError on unknown names."""
+    names = tuple(n.strip() for n in (text or "").split(",") if n.strip())
+    unknown = [n for n in names if n not in SERVICES]
+    if unknown:
+        raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(SERVICES)}")
+    return names
+
+
+class Progress:
+    """The run's progress lines on stderr (silent when ``enabled`` is false)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+
+    def __call__(self, text: str) -> None:
+        if self.enabled:
+            print(text, file=sys.stderr, flush=True)

@@ -1,0 +1,36 @@
+"""What one run leaves to its results: the recorded messages, the services' last status and the
+service events (:class:`RunRecord`).
+
+``hil run`` fills it from what its launcher collected (:mod:`hil.harness.launcher`),
+``hil report`` from a recording (:mod:`hil.results.report`); the results room turns either into
+metrics.json, series.csv and figure.png by the same functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
+"""Topics the harness records for the metrics (truth, navigation, fixes, commands, link)."""
+
+
+@dataclass
+class RunRecord:
+    """What the harness collected: decoded messages per recorded topic, and service status."""
+
+    messages: dict[str, list[Any]]
+    statuses: dict[str, dict[str, Any]]
+    pids: dict[str, int]
+    wall_s: float
+    sim_s: float
+    ticks: int
+    router_locator: str
+    rejected_by_harness: int = 0
+    # Implausible messages the harness refused (recorded topics, dones), per topic.
+    untrusted_by_harness: dict[str, int] = field(default_factory=dict)
+    # Service faults (docs/faults.md): restarts per service, kill/death/restart events, and
+    # the last status of each incarnation that was killed (its counters are not lost).
+    restarts: dict[str, int] = field(default_factory=dict)
+    service_events: list[dict[str, Any]] = field(default_factory=list)
+    retired_statuses: dict[str, list[dict[str, Any]]] = field(default_factory=dict)

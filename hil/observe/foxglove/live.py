@@ -1,0 +1,227 @@
+"""Live view: a run's decoded channels served over the Foxglove WebSocket protocol.
+
+:class:`LiveView` starts foxglove-sdk's WebSocket server (subprotocol ``foxglove.sdk.v1``,
+127.0.0.1 unless told otherwise, read-only: no client publishing, parameters or services),
+advertises every channel of :data:`hil.observe.foxglove.channels.CHANNELS` at once, then joins
+the run over Zenoh (as ``hil record`` does), converts each message with :class:`ViewBuilder` on
+its own thread and logs it to the server (log time = start wall clock + simulated time). The same
+channels are in every ``--record`` recording; ``docs/viewing.md`` describes them and the layout.
+
+Used by ``hil run --view [PORT]`` (:func:`viewing_run`) and ``hil view --run OUT | --connect L``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import queue
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import foxglove
+import zenoh
+
+from hil.harness.options import RunError, RunOptions
+from hil.observe.foxglove.channels import CHANNELS, ViewChannel, ViewMessage
+from hil.observe.foxglove.convert import ViewBuilder, view_of
+from hil.observe.foxglove.events import planned_events
+from hil.observe.foxglove.scene import geometry_from_scenario
+from shared.bus import BusConfig, zenoh_config
+from shared.protocol import alive_key
+
+DEFAULT_PORT = 8765
+"""Foxglove's usual WebSocket port."""
+
+_ALIVE = "\x00alive"
+_GONE = "\x00gone"
+
+
+class LiveView:
+    """A Foxglove WebSocket server showing one run (see the module docstring).
+
+    Parameters
+    ----------
+    host, port : str, int
+        Where the server listens (port 0: a free one; read :attr:`port` after :meth:`serve`).
+    view : ViewBuilder, optional
+        The converter (default: the paper's geometry, no planned faults).
+    prefix, vehicle : str
+        Key prefix of the run.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        view: ViewBuilder | None = None,
+        prefix: str = "hil",
+        vehicle: str = "auv1",
+    ) -> None:
+        self.host = host
+        self.requested_port = port
+        self.view = view or ViewBuilder()
+        self.prefix = prefix
+        self.vehicle = vehicle
+        self.ctx = foxglove.Context()
+        self.server: Any = None
+        self.channels: dict[str, Any] = {}
+        self.epoch_ns = time.time_ns()
+        self.logged = 0
+        self.error: BaseException | None = None
+        self._q: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._session: zenoh.Session | None = None
+        self._subs: list[Any] = []
+        self._thread: threading.Thread | None = None
+        self.closing = False
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port) if self.server is not None else 0
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def serve(self) -> None:
+        """Start the WebSocket server and advertise every view channel."""
+        self.server = foxglove.start_server(
+            name=f"auv-hil {self.prefix}/{self.vehicle}",
+            host=self.host,
+            port=self.requested_port,
+            context=self.ctx,
+        )
+        for ch in CHANNELS:
+            self.channels[ch.topic] = _fox_channel(ch, self.ctx)
+
+    def join(self, connect: Sequence[str]) -> None:
+        """Subscribe to the run at ``connect`` and start converting (returns at once)."""
+        cfg = BusConfig(
+            prefix=self.prefix, vehicle=self.vehicle, mode="peer", connect=tuple(connect)
+        )
+        self._session = zenoh.open(zenoh_config(cfg))
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes()))
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            put((_ALIVE if sample.kind == zenoh.SampleKind.PUT else _GONE, name.encode()))
+
+        self._thread = threading.Thread(target=self._loop, name="live-view", daemon=True)
+        self._thread.start()
+        self._subs.append(
+            self._session.declare_subscriber(f"{self.prefix}/{self.vehicle}/**", on_sample)
+        )
+        self._subs.append(
+            self._session.liveliness().declare_subscriber(
+                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
+            )
+        )
+
+    def _loop(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            key, payload = item
+            try:
+                if key in (_ALIVE, _GONE):
+                    msgs = self.view.on_service(payload.decode(), key == _ALIVE, self.closing)
+                else:
+                    msgs = view_of(self.view, key, payload)
+                self.publish(msgs)
+            except Exception as exc:  # a view problem never stops the run; close() reports it
+                self.error = exc
+
+    def publish(self, msgs: Sequence[ViewMessage]) -> None:
+        """Log view messages to the server's channels."""
+        for vm in msgs:
+            t_ns = self.epoch_ns + max(round(vm.t_s * 1e9), 0)
+            self.channels[vm.channel.topic].log(vm.data, log_time=t_ns)
+            self.logged += 1
+
+    def close(self) -> None:
+        """Stop receiving, publish what is queued, stop the server."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
+def _fox_channel(ch: ViewChannel, ctx: foxglove.Context) -> Any:
+    schema = foxglove.Schema(name=ch.schema_name, encoding=ch.schema_encoding, data=ch.schema_data)
+    return foxglove.Channel(
+        ch.topic, schema=schema, message_encoding=ch.message_encoding, context=ctx
+    )
+
+
+def builder_for_run_dir(run_dir: Path | None) -> ViewBuilder:
+    """A converter with the run's scenario (``OUT/scenario.json``) when there is one."""
+    from hil.harness.scenario import Scenario
+    from shared.config import ConfigError, from_mapping
+
+    path = None if run_dir is None else run_dir / "scenario.json"
+    if path is None or not path.exists():
+        return ViewBuilder()
+    try:
+        sc = from_mapping(Scenario, json.loads(path.read_text(encoding="utf-8")), where=str(path))
+    except (ConfigError, ValueError):
+        return ViewBuilder()  # an older or foreign run folder: the paper's geometry
+    return ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+
+
+@contextlib.contextmanager
+def viewing_run(
+    port: int | None,
+    opts: RunOptions,
+    view: ViewBuilder,
+    host: str = "127.0.0.1",
+) -> Iterator[RunOptions]:
+    """``opts`` extended to serve the run live (unchanged when ``port`` is None).
+
+    The server starts at once (``OUT/view.json`` says where, so a client can connect before
+    the clock starts) and joins the run's router once every service is alive.
+    """
+    if port is None:
+        yield opts
+        return
+    live = LiveView(host, port, view, opts.prefix, opts.vehicle)
+    try:
+        live.serve()
+    except Exception as exc:  # the SDK raises its own error type when the port is taken
+        raise RunError(f"--view: cannot listen on {host}:{port}: {exc}") from None
+    (opts.out_dir).mkdir(parents=True, exist_ok=True)
+    (opts.out_dir / "view.json").write_text(
+        json.dumps({"url": live.url, "host": host, "port": live.port}) + "\n", encoding="utf-8"
+    )
+    print(f"live view on {live.url} (Foxglove: Open connection)", file=sys.stderr, flush=True)
+
+    def on_ready(locator: str) -> None:
+        live.join((locator,))
+        if opts.on_ready is not None:
+            opts.on_ready(locator)
+
+    def before_stop() -> None:
+        if opts.before_stop is not None:
+            opts.before_stop()
+        live.closing = True
+
+    try:
+        yield dataclasses.replace(opts, on_ready=on_ready, before_stop=before_stop)
+    finally:
+        live.close()

@@ -1,0 +1,286 @@
+"""`hil monitor`: a live table of every topic of a run, and of who is alive.
+
+Per key: messages, rate and jitter (over the last few seconds), payload size, sequence gaps
+(and sequence numbers that went back: duplicates or reordering), decode errors with the last
+reason; plus which services hold a liveliness token. Refreshes every second until Ctrl-C;
+``--once S`` listens S seconds, prints one table (or JSON with ``--json``) and exits.
+
+Warnings (realtime, :func:`health_warnings`): services that disagree on the run's epoch (each
+one's status ``t_now_s`` against this process's clock), and keys whose data is stale (its
+header time lags the run's clock when it arrives) or that went silent.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hil.harness.join import Target
+from hil.observe.wire import header_seq, header_time_s, message_class_for, split_key
+from shared.bus import query_json
+from shared.names import SERVICES
+from shared.protocol import TOPICS, DecodeError, Message, decode
+
+EPOCH_TOLERANCE_S = 0.2
+"""Services whose epochs differ by more than this are named (beacon delays are ~ms)."""
+STALE_S = 1.0
+"""Data whose header time lags the run's clock by more than this on arrival is stale."""
+
+
+@dataclass
+class KeyStats:
+    """What arrived on one key."""
+
+    key: str
+    expect: type[Message] | None
+    count: int = 0
+    bytes_total: int = 0
+    last_size: int = 0
+    last_seq: int | None = None
+    gaps: int = 0
+    missing: int = 0
+    backwards: int = 0
+    errors: int = 0
+    last_error: str = ""
+    arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+    last_t_s: float | None = None  # header time of the newest message
+    last_arrival: float | None = None  # time.monotonic() when it arrived
+
+    def add(self, payload: bytes, t_mono: float) -> None:
+        self.count += 1
+        self.last_t_s = header_time_s(payload)
+        self.last_arrival = t_mono
+        self.last_size = len(payload)
+        self.bytes_total += len(payload)
+        self.arrivals.append(t_mono)
+        try:
+            decode(payload, self.expect)
+        except DecodeError as exc:
+            self.errors += 1
+            self.last_error = str(exc)
+            return
+        seq = header_seq(payload)
+        if self.last_seq is not None:
+            if seq > self.last_seq + 1:
+                self.gaps += 1
+                self.missing += seq - self.last_seq - 1
+            elif seq <= self.last_seq:
+                self.backwards += 1
+        self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
+
+    def rate_jitter(self, now: float, window_s: float) -> tuple[float | None, float | None]:
+        """Messages per second and std of the arrival intervals (s) over the last window."""
+        t = np.array([a for a in self.arrivals if a >= now - window_s])
+        if len(t) < 2 or t[-1] <= t[0]:
+            return None, None
+        dt = np.diff(t)
+        return (len(t) - 1) / float(t[-1] - t[0]), float(np.std(dt)) if len(dt) > 1 else 0.0
+
+
+class Monitor:
+    """Listens to ``key_expr`` and to the liveliness tokens of a run; see the module docstring."""
+
+    def __init__(self, session: zenoh.Session, target: Target, key_expr: str) -> None:
+        self.target = target
+        self.stats: dict[str, KeyStats] = {}
+        self.alive: set[str] = set()
+        self.t0 = time.monotonic()
+        self._q: queue.SimpleQueue[tuple[str, bytes, float]] = queue.SimpleQueue()
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+        self._lock = threading.Lock()
+        self.session = session
+        self.epochs: dict[str, float] = {}  # service -> its t = 0 on this process's clock
+        self.clocks: dict[str, str] = {}
+        self.beacon_epoch: float | None = None  # from the clock master's beacons
+        self._sub = session.declare_subscriber(key_expr, on_sample)
+        self._alive_sub = session.liveliness().declare_subscriber(
+            f"{target.base}/alive/*", self._on_alive, history=True
+        )
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+
+    def pump(self, until: float) -> None:
+        """Take in what arrived, until ``until`` (monotonic)."""
+        while True:
+            timeout = until - time.monotonic()
+            if timeout <= 0:
+                timeout = 0.0
+            try:
+                key, payload, t = self._q.get(timeout=timeout) if timeout else self._q.get_nowait()
+            except queue.Empty:
+                return
+            st = self.stats.get(key)
+            if st is None:
+                _p, _v, suffix = split_key(key)
+                st = self.stats[key] = KeyStats(key, message_class_for(suffix))
+            st.add(payload, t)
+            if key.endswith("/clock/tick") and st.last_t_s is not None:
+                est = t - st.last_t_s  # minimum-delay filter, as the services take t = 0
+                if self.beacon_epoch is None or est < self.beacon_epoch:
+                    self.beacon_epoch = est
+
+    def check_epochs(self, timeout_s: float = 0.3) -> None:
+        """Ask every service for its time (status ``t_now_s``) and its clock."""
+        t_sent = time.monotonic()
+        for st in query_json(self.session, f"{self.target.base}/status/*", timeout_s):
+            name = str(st.get("name", "?"))
+            self.clocks[name] = str(st.get("clock", ""))
+            t_now = st.get("t_now_s")
+            if isinstance(t_now, int | float):
+                # The answer left the service between t_sent and now: take the middle.
+                self.epochs[name] = (t_sent + time.monotonic()) / 2 - float(t_now)
+
+    def snapshot(self, window_s: float) -> dict[str, Any]:
+        now = time.monotonic()
+        rows = []
+        for key in sorted(self.stats):
+            st = self.stats[key]
+            rate, jitter = st.rate_jitter(now, window_s)
+            _p, _v, suffix = split_key(key)
+            nominal = next((t.rate_hz for t in TOPICS.values() if t.suffix == suffix), None)
+            rows.append(
+                {
+                    "key": key,
+                    "type": st.expect.__name__ if st.expect else "?",
+                    "count": st.count,
+                    "rate_hz": rate,
+                    "nominal_hz": nominal,
+                    "jitter_ms": None if jitter is None else 1000 * jitter,
+                    "size_b": st.last_size,
+                    "gaps": st.gaps,
+                    "missing": st.missing,
+                    "backwards": st.backwards,
+                    "errors": st.errors,
+                    "last_error": st.last_error,
+                }
+            )
+        with self._lock:
+            alive = sorted(self.alive)
+        realtime = self.target.clock == "realtime" or "realtime" in self.clocks.values()
+        run_epoch = self.beacon_epoch
+        if run_epoch is None and self.epochs:
+            run_epoch = float(np.median(list(self.epochs.values())))
+        warnings = health_warnings(
+            self.epochs, list(self.stats.values()), run_epoch, now, realtime
+        ) if realtime else []
+        return {
+            "warnings": warnings,
+            "epoch_offsets_ms": {
+                n: round(1e3 * (e - run_epoch), 1) for n, e in sorted(self.epochs.items())
+            } if run_epoch is not None else {},
+            "connect": list(self.target.connect),
+            "prefix": self.target.prefix,
+            "vehicle": self.target.vehicle,
+            "listened_s": now - self.t0,
+            "alive": alive,
+            "missing": [s for s in SERVICES if s not in alive],
+            "topics": rows,
+        }
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._alive_sub.undeclare()
+
+
+def health_warnings(
+    epochs: dict[str, float],
+    stats: list[KeyStats],
+    run_epoch: float | None,
+    now: float,
+    realtime: bool,
+    tolerance_s: float = EPOCH_TOLERANCE_S,
+    stale_s: float = STALE_S,
+) -> list[str]:
+    """What looks wrong in a realtime run.
+
+    Parameters
+    ----------
+    epochs : dict
+        Each service's t = 0 as ``time.monotonic()`` of this process (s).
+    stats : list of KeyStats
+        What arrived per key.
+    run_epoch : float or None
+        The run's t = 0 on the same clock (from the beacons, else the services' median).
+    now : float
+        ``time.monotonic()`` now (s).
+    realtime : bool
+        Lockstep times are simulated: nothing is checked then.
+    """
+    out: list[str] = []
+    if not realtime:
+        return out
+    if len(epochs) >= 2:
+        lo, hi = min(epochs.values()), max(epochs.values())
+        if hi - lo > tolerance_s:
+            mid = float(np.median(list(epochs.values())))
+            offs = ", ".join(f"{n} {e - mid:+.2f} s" for n, e in sorted(epochs.items()))
+            out.append(f"services disagree on the run's epoch by {hi - lo:.2f} s ({offs})")
+    for st in sorted(stats, key=lambda s: s.key):
+        _p, _v, suffix = split_key(st.key)
+        if not suffix or suffix.startswith(("clock/", "status/", "alive/")):
+            continue
+        if st.last_arrival is None:
+            continue
+        if run_epoch is not None and st.last_t_s is not None:
+            lag = (st.last_arrival - run_epoch) - st.last_t_s
+            if lag > stale_s:
+                out.append(f"{st.key}: stale data, {lag:.1f} s behind the run's clock on arrival")
+        nominal = next((t.rate_hz for t in TOPICS.values() if t.suffix == suffix), None)
+        quiet = now - st.last_arrival
+        if nominal and quiet > max(3.0 / nominal, 2.0):
+            out.append(f"{st.key}: nothing for {quiet:.1f} s (nominal {nominal:g} Hz)")
+    return out
+
+
+def _num(v: float | None, fmt: str) -> str:
+    return "-" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+def render(snap: dict[str, Any]) -> str:
+    """The table as text."""
+    base = f"{snap['prefix']}/{snap['vehicle']}/"
+    lines = [
+        f"hil monitor  {', '.join(snap['connect'])}  {base}**  "
+        f"({snap['listened_s']:.0f} s)  {time.strftime('%H:%M:%S')}",
+        "alive: "
+        + (", ".join(snap["alive"]) or "nobody")
+        + (f"   not alive: {', '.join(snap['missing'])}" if snap["missing"] else ""),
+        "",
+        f"{'key':<26} {'type':<13} {'msgs':>7} {'rate Hz':>8} {'nom':>5} {'jit ms':>7} "
+        f"{'size B':>7} {'gaps':>5} {'back':>5} {'errors':>6}  last error",
+    ]
+    for r in snap["topics"]:
+        key = r["key"][len(base) :] if r["key"].startswith(base) else r["key"]
+        nom = "-" if not r["nominal_hz"] else f"{r['nominal_hz']:g}"
+        lines.append(
+            f"{key:<26} {r['type']:<13} {r['count']:>7} {_num(r['rate_hz'], '.1f'):>8} {nom:>5} "
+            f"{_num(r['jitter_ms'], '.1f'):>7} {r['size_b']:>7} {r['gaps']:>5} "
+            f"{r['backwards']:>5} {r['errors']:>6}  {r['last_error'][:60]}"
+        )
+    if not snap["topics"]:
+        lines.append("(no message yet)")
+    for w in snap.get("warnings", []):
+        lines.append(f"WARNING: {w}")
+    return "\n".join(lines)
+
+
+
+

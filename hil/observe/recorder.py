@@ -1,0 +1,298 @@
+"""Recording a live run to MCAP (``hil record``, ``hil run --record``): :class:`Recorder`
+joins the run from its own Zenoh session and writes every message under
+``PREFIX/VEHICLE/**``, byte for byte, with the decoded view beside it (:mod:`hil.observe.mcap`
+describes the file). :func:`recording_run` attaches one to a launch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import zenoh
+
+from hil.harness.options import RunOptions
+from hil.observe.foxglove.convert import ViewBuilder, view_of
+from hil.observe.mcap import McapLog
+from hil.observe.wire import DONE_PREFIX, split_key
+from shared.bus import BusConfig, query_json, zenoh_config
+from shared.protocol import TOPICS_BY_ID, DecodeError, Done, alive_key, decode, status_key
+from shared.security import SecurityConfig
+
+_ALIVE = "\x00alive"
+_GONE = "\x00gone"
+
+
+class Recorder:
+    """Records a live run to MCAP from its own Zenoh session (client of the run's router).
+
+    Parameters
+    ----------
+    path : Path
+        The ``.mcap`` file to write (replaced if it exists).
+    connect : sequence of str
+        Zenoh locators of the run (``tcp/127.0.0.1:PORT`` from ``OUT/run.json``).
+    prefix, vehicle : str
+        Key prefix of the run; everything under ``prefix/vehicle/**`` is recorded.
+    metadata : dict, optional
+        Extra entries of the ``run`` metadata record (e.g. ``scenario`` as JSON).
+    key_expr : str, optional
+        What to record instead of ``prefix/vehicle/**``.
+    security : SecurityConfig, optional
+        A secure run: the recorder's certificate (docs/security.md).
+    view : ViewBuilder or None, optional
+        Converter of the decoded channels (default: one with the paper's geometry);
+        ``False`` records the raw channels only.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        connect: Sequence[str],
+        prefix: str = "hil",
+        vehicle: str = "auv1",
+        metadata: dict[str, str] | None = None,
+        key_expr: str | None = None,
+        security: SecurityConfig | None = None,
+        view: ViewBuilder | bool | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.security = security
+        self.connect = tuple(connect)
+        self.prefix = prefix
+        self.vehicle = vehicle
+        self.key_expr = key_expr or f"{prefix}/{vehicle}/**"
+        self.meta = {"prefix": prefix, "vehicle": vehicle, "locator": ",".join(self.connect)}
+        self.meta.update(metadata or {})
+        self._q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+        self._session: zenoh.Session | None = None
+        self._sub: Any = None
+        self._thread: threading.Thread | None = None
+        self._stream: IO[bytes] | None = None
+        self._log: McapLog | None = None
+        self._lock = threading.Lock()
+        self._received = 0
+        self._last_rx = time.monotonic()
+        self._dones: dict[str, Done] = {}
+        self._key_counts: Counter[str] = Counter()
+        self.error: BaseException | None = None
+        self.view: ViewBuilder | None = (
+            None if view is False else view if isinstance(view, ViewBuilder) else ViewBuilder()
+        )
+        self.view_s = 0.0  # CPU time spent converting and writing the decoded channels
+        self._epoch_ns = time.time_ns()
+        self._alive_sub: Any = None
+        self.closing = False  # set once the run is being stopped: services leaving is expected
+
+    @property
+    def received(self) -> int:
+        return self._received
+
+    def start(self) -> None:
+        """Connect, subscribe, and make sure the router routes to us before returning."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in stop()
+        self._log = McapLog(self._stream)
+        self._log.metadata("run", self.meta)
+        self._epoch_ns = time.time_ns()
+        if self.view is not None:
+            self._log.metadata("view", {"epoch_ns": str(self._epoch_ns), "time": "epoch_ns + t_s"})
+        # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
+        cfg = BusConfig(
+            prefix=self.prefix,
+            vehicle=self.vehicle,
+            mode="peer",
+            connect=self.connect,
+            security=self.security,
+        )
+        self._session = zenoh.open(zenoh_config(cfg))
+        deadline = time.monotonic() + 3.0
+        info = self._session.info
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() > deadline:  # a peer session retries silently
+                raise RuntimeError(f"nothing answers at {', '.join(self.connect)}")
+            time.sleep(0.01)
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._sub = self._session.declare_subscriber(self.key_expr, on_sample)
+        if self.view is not None:
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                up = sample.kind == zenoh.SampleKind.PUT
+                put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
+
+            self._alive_sub = self._session.liveliness().declare_subscriber(
+                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
+            )
+        self._barrier()
+        if self._wait_linked():
+            self._barrier()
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def _barrier(self) -> None:
+        """A round trip to the router: it has processed our subscription when it answers."""
+        assert self._session is not None
+        for zid in self._session.info.routers_zid():
+            for _reply in self._session.get(f"@/{zid}/router", timeout=2.0):
+                pass
+
+    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
+        """Wait until this session has a direct link to every service that answers its status
+        query (peers publish to each other directly: until the link is up, a service may not
+        yet know of our subscription and its first messages would miss us). Returns whether
+        there were services to wait for."""
+        assert self._session is not None
+        info = self._session.info
+        key = status_key(self.prefix, self.vehicle, "*")
+        deadline = time.monotonic() + timeout_s
+        zids = {str(r["zid"]) for r in query_json(self._session, key, 1.0) if r.get("zid")}
+        while zids and time.monotonic() < deadline:
+            if zids <= {str(z) for z in info.peers_zid()}:
+                break
+            time.sleep(0.01)
+        return bool(zids)
+
+    def _write_loop(self) -> None:
+        assert self._log is not None
+        log = self._log
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            key, payload, t_ns = item
+            try:
+                if key in (_ALIVE, _GONE):
+                    if self.view is not None:
+                        events = self.view.on_service(payload.decode(), key == _ALIVE, self.closing)
+                        log.write_view(events, self._epoch_ns)
+                    continue
+                log.write(key, payload, t_ns)
+                if self.view is not None:
+                    t0 = time.thread_time()
+                    log.write_view(view_of(self.view, key, payload), self._epoch_ns)
+                    self.view_s += time.thread_time() - t0
+            except Exception as exc:  # keep the run going; stop() reports it
+                self.error = exc
+                return
+            with self._lock:
+                self._received += 1
+                self._last_rx = time.monotonic()
+                self._key_counts[key] += 1
+                _p, _v, suffix = split_key(key)
+                if suffix.startswith(DONE_PREFIX):
+                    with contextlib.suppress(DecodeError):
+                        self._dones[suffix[len(DONE_PREFIX) :]] = decode(payload, Done)
+
+    def complete(self) -> bool:
+        """True when every message the last recorded dones account for has been recorded."""
+        with self._lock:
+            if not self._dones:
+                return time.monotonic() - self._last_rx > 0.3
+            if len({d.tick for d in self._dones.values()}) > 1:
+                return False
+            for d in self._dones.values():
+                for tid, count in d.counts().items():
+                    topic = TOPICS_BY_ID.get(tid)
+                    if topic is None:
+                        continue
+                    key = topic.key(self.prefix, self.vehicle)
+                    if self._key_counts[key] < count:
+                        return False
+            return True
+
+    def settle(self, timeout_s: float = 3.0) -> bool:
+        """Wait until :meth:`complete` (or the timeout); returns whether it completed."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.complete():
+                return True
+            time.sleep(0.02)
+        return self.complete()
+
+    def stop(self) -> int:
+        """Stop receiving, write everything queued, close the file; returns the message count."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
+            self._alive_sub = None
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join(timeout=30.0)
+            self._thread = None
+        if self._log is not None:
+            self._log.close()
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        return self._received
+
+
+@contextlib.contextmanager
+def recording_run(
+    path: Path | None,
+    opts: RunOptions,
+    metadata: dict[str, str] | None = None,
+    view: ViewBuilder | bool | None = None,
+    holder: list[Recorder] | None = None,
+) -> Iterator[RunOptions]:
+    """``opts`` extended to record the run to ``path`` (unchanged when ``path`` is None).
+
+    The recorder joins once every service is alive (``on_ready``) and, before the launcher
+    stops anything, waits until it holds every message the last dones account for
+    (``before_stop``); the file is finished on every exit path. ``view``: the converter of
+    the decoded channels (None: the paper's geometry; False: raw channels only).
+    """
+    if path is None:
+        yield opts
+        return
+    holder = [] if holder is None else holder  # the caller may pass a list to look at them
+    meta = dict(metadata or {})
+
+    def on_ready(locator: str) -> None:
+        from hil.harness.join import read_run_json, target_security
+
+        # A secure run: join with the record identity from the run's keys (run.json).
+        security = target_security(read_run_json(opts.out_dir), None, "record")
+        rec = Recorder(
+            path,
+            (locator,),
+            opts.prefix,
+            opts.vehicle,
+            metadata=meta,
+            security=security,
+            view=view,
+        )
+        rec.start()
+        holder.append(rec)
+        if opts.on_ready is not None:
+            opts.on_ready(locator)
+
+    def before_stop() -> None:
+        if opts.before_stop is not None:
+            opts.before_stop()
+        for rec in holder:
+            rec.settle(3.0)
+            rec.closing = True
+
+    try:
+        yield dataclasses.replace(opts, on_ready=on_ready, before_stop=before_stop)
+    finally:
+        for rec in holder:
+            rec.stop()

@@ -1,0 +1,232 @@
+"""metrics.json: the Section IV metrics of one run, its fault and trust accounting, and the
+files every run ends with (:func:`write_results`: metrics.json, series.csv, figure.png).
+
+``hil run`` calls :func:`write_results` on what its launcher collected
+(:class:`~hil.harness.run_record.RunRecord`), ``hil report`` on what a recording holds
+(:mod:`hil.results.report`), so both compute the same figures. A run cut short gets
+:func:`incomplete_document` instead, with :func:`cut_short_reason`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.harness.options import RunError
+from hil.harness.run_dir import dump_json
+from hil.harness.run_record import RunRecord
+from hil.harness.scenario import Scenario
+from hil.results import metrics
+from hil.results.figures import plot_runs
+from hil.results.series import Series, build_series, localization_rmse, write_series_csv
+from shared.faults import aggregate_fault_counts, link_outage_s
+from shared.names import SERVICES
+
+METRIC_KEYS = (
+    "t_a_s",
+    "t_b_s",
+    "restore_s",
+    "rmse_x_m",
+    "rmse_y_m",
+    "rmse_theta_rad",
+    "time_in_cone_frac",
+    "bits_delivered",
+    "mean_bitrate_bps",
+    "loc_rmse_m",
+    "controller",
+    "clock",
+    "seed",
+    "sim_s",
+    "wall_s",
+    "services",
+)
+
+
+def compute_metrics(sc: Scenario, series: Series, messages: dict[str, list[Any]]) -> dict[str, Any]:
+    """The Section IV metrics (t_a, t_b, restore, RMSE, time in cone, bits, localisation)."""
+    t = series.t
+    in_cone = series["in_cone"] > 0.5
+    m = sc.metrics
+    rm = metrics.tracking_rmse(
+        t,
+        np.column_stack([series["ship_x_m"], series["ship_y_m"], series["ship_heading_rad"]]),
+        np.column_stack([series["auv_x_m"], series["auv_y_m"], series["auv_psi_rad"]]),
+        t_from_s=m.rmse_from_s,
+        t_to_s=m.rmse_to_s,
+    )
+    dist_t = sc.disturbance_t_s
+    link_up = series["link_up"] > 0.5
+    bits = float(series["bits_delivered"][-1]) if len(t) else 0.0
+    duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    return {
+        "t_a_s": metrics.cone_arrival_time(t, in_cone),
+        "t_b_s": metrics.established_time(t, in_cone),
+        "restore_s": None if dist_t is None else metrics.restore_time(t, in_cone, dist_t),
+        "rmse_x_m": rm["x"],
+        "rmse_y_m": rm["y"],
+        "rmse_theta_rad": rm["theta"],
+        "time_in_cone_frac": metrics.time_in_cone_fraction(t, in_cone),
+        "bits_delivered": bits,
+        "mean_bitrate_bps": bits / duration if duration > 0 else 0.0,
+        "loc_rmse_m": localization_rmse(messages),
+        "link_up_frac": metrics.time_in_cone_fraction(t, link_up),
+    }
+
+
+def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]:
+    """metrics.json content (keys :data:`METRIC_KEYS` plus issue-specific extras) and series."""
+    series = build_series(rec.messages)
+    m = compute_metrics(sc, series, rec.messages)
+    services = []
+    for name in SERVICES:
+        st = rec.statuses.get(name, {})
+        services.append(
+            {
+                "name": name,
+                "pid": rec.pids.get(name, st.get("pid")),
+                "published": int(st.get("published", 0)),
+                "received": int(st.get("received", 0)),
+                "rejected": int(st.get("rejected", 0)),
+            }
+        )
+    ctrl = rec.statuses.get("controller", {})
+    doc: dict[str, Any] = {
+        "t_a_s": m["t_a_s"],
+        "t_b_s": m["t_b_s"],
+        "restore_s": m["restore_s"],
+        "rmse_x_m": m["rmse_x_m"],
+        "rmse_y_m": m["rmse_y_m"],
+        "rmse_theta_rad": m["rmse_theta_rad"],
+        "time_in_cone_frac": m["time_in_cone_frac"],
+        "bits_delivered": m["bits_delivered"],
+        "mean_bitrate_bps": m["mean_bitrate_bps"],
+        "loc_rmse_m": m["loc_rmse_m"],
+        "controller": sc.controller.law,
+        "clock": sc.clock,
+        "seed": sc.seed,
+        "sim_s": rec.sim_s,
+        "wall_s": rec.wall_s,
+        "services": services,
+        "mpc_failures": int(ctrl.get("mpc_failures", 0)),
+    }
+    doc.update(fault_metrics(rec, series))
+    doc.update(untrusted_metrics(rec))
+    complete, reason = completeness(sc, series)
+    doc["complete"] = complete
+    doc["reason"] = reason
+    return doc, series
+
+
+def untrusted_metrics(rec: RunRecord) -> dict[str, Any]:
+    """Implausible messages refused during the run, per topic (shared/plausibility.py): by
+    every service (every incarnation) and by the harness itself. Without --secure these are
+    the forgeries and floods that were caught; plausible forgeries are not (docs/security.md)."""
+    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    per_topic: dict[str, int] = dict(rec.untrusted_by_harness)
+    for st in statuses:
+        for topic, n in (st.get("untrusted_by_topic") or {}).items():
+            per_topic[str(topic)] = per_topic.get(str(topic), 0) + int(n)
+    total = sum(per_topic.values())
+    return {"untrusted": dict(sorted(per_topic.items())), "untrusted_total": total}
+
+
+def completeness(sc: Scenario, series: Any) -> tuple[bool, str]:
+    """(True, "") when the recorded series reaches the end of the run, else (False, why): a
+    run whose series stops early must not pass for a finished one."""
+    t = series.t
+    last = float(t[-1]) if len(t) else 0.0
+    slack = sc.dt_s / 2 if sc.clock == "lockstep" else 1.0
+    if last < sc.duration_s - slack:
+        return False, f"truncated series: AUV states end at t = {last:.2f} s of {sc.duration_s:g} s"
+    return True, ""
+
+
+def incomplete_document(sc: Scenario, reason: str) -> dict[str, Any]:
+    """metrics.json of a run cut short before any result could be collected."""
+    return {
+        "complete": False,
+        "reason": reason,
+        "scenario": sc.name,
+        "controller": sc.controller.law,
+        "clock": sc.clock,
+        "seed": sc.seed,
+        "sim_s": sc.duration_s,
+    }
+
+
+def fault_metrics(rec: RunRecord, series: Any) -> dict[str, Any]:
+    """Fault accounting of metrics.json (docs/faults.md): per-topic impairment counters
+    (summed over every service and every incarnation of a restarted one), watchdog trips,
+    restarts, and the time the link was down after the first cone arrival."""
+    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    ctrl = [s for s in statuses if s.get("name") == "controller"]
+    return {
+        "faults": aggregate_fault_counts(statuses),
+        "watchdog_trips": sum(int(s.get("watchdog_trips", 0)) for s in ctrl),
+        "restarts": sum(rec.restarts.values()),
+        "restarts_by_service": dict(rec.restarts),
+        "link_outage_s": link_outage_s(series.t, series["in_cone"] > 0.5, series["link_up"] > 0.5),
+        "service_events": list(rec.service_events),
+        "fault_events": [e for s in statuses for e in s.get("fault_events", [])],
+    }
+
+
+def write_results(
+    sc: Scenario,
+    rec: RunRecord,
+    out_dir: Path,
+    external: tuple[str, ...] = (),
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """metrics.json, series.csv and figure.png of one run into ``out_dir``; returns the
+    metrics document. ``hil run`` calls it on what its launcher collected, ``hil report`` on
+    what a recording holds (hil/report.py), so both compute the same figures."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc, series = metrics_document(sc, rec)
+    offload = offload_accounting(sc, rec, series, out_dir)
+    if offload is not None:
+        doc["data"] = offload[0]
+    for s in doc["services"]:  # an outside device may not answer the status query: zeros
+        s["external"] = s["name"] in external
+    doc.update(extra or {})
+    dump_json(out_dir / "metrics.json", doc)
+    write_series_csv(out_dir / "series.csv", series)
+    plot_runs(
+        out_dir / "figure.png",
+        {sc.controller.law: series},
+        sc,
+        title=f"{sc.name}: {sc.controller.law}, {sc.clock}, seed {sc.seed}",
+        events=rec.service_events,
+        data=offload,
+    )
+    return doc
+
+
+def offload_accounting(
+    sc: Scenario, rec: RunRecord, series: Any, out_dir: Path
+) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """metrics.json ``data`` and the figure's data series of an offload run (hil/offload.py)."""
+    if not sc.offload.enabled:
+        return None
+    from hil.results.offload import data_metrics, data_series
+
+    jdir = Path(sc.offload.journal_dir) if sc.offload.journal_dir else out_dir / "offload"
+    if not jdir.is_dir():  # hil report of a recording: the journals stay with the modems
+        return None
+    data = data_metrics(
+        jdir, rec.statuses, rec.retired_statuses, series.t, series["bitrate_bps"]
+    )
+    return data, data_series(jdir)
+
+
+def cut_short_reason(exc: BaseException) -> str:
+    """One line saying why a run ended early."""
+    if isinstance(exc, KeyboardInterrupt):
+        return f"interrupted ({exc})" if str(exc) else "interrupted"
+    text = str(exc).strip().splitlines()
+    head = text[0] if text else ""
+    return f"{type(exc).__name__}: {head}" if not isinstance(exc, RunError) else head
+
+

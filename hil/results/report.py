@@ -1,0 +1,137 @@
+"""`hil report REC.mcap --out DIR`: the metrics, series and figure of `hil run`, from a recording.
+
+Any MCAP file with the harness's topics (``ship/truth``, ``auv/truth``, ``loc/fix``,
+``ctrl/thrust``, ``modem/link``, ...) is enough: a ``hil run --record`` file, a compose
+deployment or a lab session recorded with ``hil record --connect L --for S``. The recording's
+messages are decoded into the same per-topic lists the launcher collects, and
+:func:`hil.results.document.write_results` (the function ``hil run`` itself ends with) writes
+metrics.json, series.csv and figure.png, so a run's own recording gives that run's figures.
+
+The scenario (metric windows, disturbance time, optical parameters) is the one the recording
+carries (``hil run --record`` stores it in the ``run`` metadata); otherwise the one given, or
+the built-in ``nominal`` one with the recording's clock.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from hil.harness.run_record import RECORDED, RunRecord
+from hil.harness.scenario import Scenario, load_scenario
+from hil.observe.mcap import Recording, load_json_meta, read_mcap
+from shared.config import from_mapping
+from shared.protocol import TOPICS, DecodeError, decode
+
+
+class ReportError(RuntimeError):
+    """The recording cannot be evaluated; the message says what is missing and where."""
+
+
+@dataclass(frozen=True)
+class ReportSource:
+    """Where the report's scenario came from, and what the recording held."""
+
+    scenario_from: str
+    n_messages: int
+    undecodable: int
+
+
+def scenario_for(rec: Recording, path: Path, scenario: str | None) -> tuple[Scenario, str]:
+    """The scenario to evaluate ``rec`` with, and a phrase saying where it came from."""
+    if scenario is not None:
+        sc = load_scenario(scenario)
+        clock = rec.run.get("clock") or recorded_clock(rec)
+        if clock in ("lockstep", "realtime") and clock != sc.clock:
+            sc = replace(sc, clock=clock)  # type: ignore[arg-type]
+        return sc, f"scenario {scenario!r} (given)"
+    stored = load_json_meta(rec, "scenario")
+    if isinstance(stored, dict):
+        return from_mapping(Scenario, stored, f"{path} (metadata 'run.scenario')"), (
+            "the scenario stored in the recording"
+        )
+    sc, _ = scenario_for(rec, path, "nominal")
+    return sc, "the built-in 'nominal' scenario (the recording stores none; see --scenario)"
+
+
+def recorded_clock(rec: Recording) -> str:
+    """The clock a recording was made under when its metadata does not say (``hil record
+    --connect``): lockstep runs carry the services' dones, realtime ones do not."""
+    if any(m.suffix.startswith("clock/done/") for m in rec.messages):
+        return "lockstep"
+    return "realtime"
+
+
+def decode_recorded(rec: Recording) -> tuple[dict[str, list[Any]], int]:
+    """The harness's topics of ``rec`` decoded, per topic name, in recorded order (as the
+    launcher collects them), and the number of payloads that did not decode."""
+    suffix_to_name = {TOPICS[n].suffix: n for n in RECORDED}
+    messages: dict[str, list[Any]] = {n: [] for n in RECORDED}
+    bad = 0
+    for m in rec.messages:
+        name = suffix_to_name.get(m.suffix)
+        if name is None:
+            continue
+        try:
+            messages[name].append(decode(m.data, TOPICS[name].message))
+        except DecodeError:
+            bad += 1
+    return messages, bad
+
+
+def record_from_recording(sc: Scenario, rec: Recording) -> tuple[RunRecord, int]:
+    """A :class:`RunRecord` holding what ``rec`` recorded. Service counters come from the
+    recording itself (messages per publisher); pids and received counts are unknown (0)."""
+    messages, bad = decode_recorded(rec)
+    published: Counter[str] = Counter()
+    for m in rec.messages:
+        topic = next((t for t in TOPICS.values() if t.suffix == m.suffix), None)
+        if topic is not None:
+            published[topic.publisher] += 1
+    statuses = {name: {"published": n} for name, n in published.items()}
+    log_ns = [m.log_time_ns for m in rec.messages]
+    wall_s = (max(log_ns) - min(log_ns)) / 1e9 if log_ns else 0.0
+    ts = [m.t_s for m in messages["auv_truth"]]
+    stored = load_json_meta(rec, "scenario")
+    sim_s = sc.duration_s if isinstance(stored, dict) else (max(ts) - min(ts) if ts else 0.0)
+    return (
+        RunRecord(
+            messages=messages,
+            statuses=statuses,
+            pids={},
+            wall_s=wall_s,
+            sim_s=sim_s,
+            ticks=len(ts),
+            router_locator=rec.run.get("locator", ""),
+            rejected_by_harness=bad,
+        ),
+        bad,
+    )
+
+
+def report(path: Path, out_dir: Path, scenario: str | None = None) -> tuple[dict[str, Any], str]:
+    """Write metrics.json, series.csv and figure.png of the recording ``path`` into ``out_dir``.
+
+    Returns the metrics document and where its scenario came from. Raises
+    :class:`ReportError` naming the file when it cannot be read or holds no AUV state.
+    """
+    from hil.results.document import write_results
+
+    try:
+        rec = read_mcap(path)
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no such file") from None
+    except Exception as exc:  # the mcap reader raises several types on a damaged file
+        raise ReportError(f"{path}: not a readable MCAP recording ({exc})") from None
+    sc, where = scenario_for(rec, path, scenario)
+    run_rec, _bad = record_from_recording(sc, rec)
+    if not run_rec.messages["auv_truth"]:
+        present = ", ".join(rec.suffixes()[:12]) or "nothing"
+        raise ReportError(
+            f"{path}: no {TOPICS['auv_truth'].suffix} message was recorded "
+            f"(the recording holds {present}); nothing to evaluate"
+        )
+    extra = {"report_of": str(path), "scenario_from": where, "undecodable": _bad}
+    return write_results(sc, run_rec, out_dir, extra=extra), where

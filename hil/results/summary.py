@@ -1,0 +1,64 @@
+"""The end-of-run summary a person reads in the terminal (``hil run``, ``hil report``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def summary_table(doc: dict[str, Any]) -> str:
+    """Human-readable end-of-run summary."""
+
+    def fmt(v: Any, unit: str = "") -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}{unit}"
+        return f"{v}{unit}"
+
+    rows = [
+        ("controller / clock / seed", f"{doc['controller']} / {doc['clock']} / {doc['seed']}"),
+        ("cone arrival t_a", fmt(doc["t_a_s"], " s")),
+        ("link established t_b", fmt(doc["t_b_s"], " s")),
+        ("restore time", fmt(doc["restore_s"], " s")),
+        (
+            "RMSE x / y / theta",
+            f"{fmt(doc['rmse_x_m'])} m / {fmt(doc['rmse_y_m'])} m / "
+            f"{fmt(doc['rmse_theta_rad'])} rad",
+        ),
+        ("time in cone", fmt(100 * doc["time_in_cone_frac"], " %")),
+        ("bits delivered", fmt(doc["bits_delivered"], " bit")),
+        ("mean bit rate", fmt(doc["mean_bitrate_bps"] / 1e6, " Mbit/s")),
+        ("localisation RMSE", fmt(doc["loc_rmse_m"], " m")),
+        (
+            "restarts / watchdog trips",
+            f"{fmt(doc.get('restarts'))} / {fmt(doc.get('watchdog_trips'))}",
+        ),
+        ("link outage after t_a", fmt(doc.get("link_outage_s"), " s")),
+        (
+            "untrusted (refused)",
+            f"{doc.get('untrusted_total', 0)}"
+            + "".join(f", {k} {v}" for k, v in sorted(doc.get("untrusted", {}).items())),
+        ),
+        (
+            "simulated / wall",
+            f"{doc['sim_s']:g} s / {doc['wall_s']:.2f} s "
+            f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
+        ),
+    ]
+    if doc.get("data"):
+        from hil.results.offload import summary_line
+
+        rows.append(("data offload", summary_line(doc["data"]) or "-"))
+    if not doc.get("complete", True):
+        rows.insert(0, ("INCOMPLETE RUN", str(doc.get("reason", ""))))
+    w = max(len(r[0]) for r in rows)
+    lines = [f"  {k:<{w}}  {v}" for k, v in rows]
+    lines.append(f"  {'service':<12} {'pid':>8} {'published':>10} {'received':>10} {'rejected':>9}")
+    for s in doc["services"]:
+        lines.append(
+            f"  {s['name']:<12} {s['pid'] or 0:>8} {s['published']:>10} {s['received']:>10} "
+            f"{s['rejected']:>9}"
+        )
+    return "\n".join(lines)
+
+

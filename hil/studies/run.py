@@ -1,0 +1,101 @@
+"""`hil run SCENARIO`: one full multi-process run, with metrics, series and a figure.
+
+:func:`execute` is the whole of it: the launch (:mod:`hil.harness.launcher`) wrapped in what
+the options ask for (a recording, a live view, shadow twins), then the results
+(:mod:`hil.results.document`) and ``run.json`` marked finished; a run cut short still leaves a
+metrics.json that says why.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from hil.harness.launcher import run_scenario
+from hil.harness.options import RunOptions
+from hil.harness.run_dir import dump_json, mark_run_json
+from hil.harness.scenario import Scenario
+from hil.observe.foxglove.convert import ViewBuilder
+from hil.observe.foxglove.events import planned_events
+from hil.observe.foxglove.live import viewing_run
+from hil.observe.foxglove.scene import geometry_from_scenario
+from hil.observe.recorder import recording_run
+from hil.results.document import cut_short_reason, incomplete_document, write_results
+from shared.config import to_mapping
+
+
+@contextlib.contextmanager
+def _shadowed(shadow: bool, external: tuple[str, ...], opts: RunOptions) -> Iterator[RunOptions]:
+    """``opts`` with the emulated twins of the external services attached (``--shadow``)."""
+    if not (shadow and external):
+        yield opts
+        return
+    from hil.bringup.shadow import shadow_run  # only then: it loads the checks' machinery
+
+    with shadow_run(opts, external) as (run_opts, _):
+        yield run_opts
+
+
+def execute(
+    sc: Scenario,
+    out_dir: Path,
+    *,
+    progress: bool = True,
+    external: tuple[str, ...] = (),
+    wait_s: float | None = None,
+    record: Path | None = None,
+    listen: tuple[str, ...] = (),
+    secure: bool = False,
+    keys: Path | None = None,
+    view_port: int | None = None,
+    view_host: str = "127.0.0.1",
+    shadow: bool = False,
+    groups: tuple[tuple[str, ...], ...] | None = None,
+    prefix: str | None = None,
+) -> dict[str, Any]:
+    """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
+    with ``record``, every message of the run to that MCAP file (hil/observe/recorder.py);
+    ``secure``:
+    mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
+    (docs/security.md); with ``view_port``, the run live over the Foxglove WebSocket protocol
+    (hil/observe/foxglove/live.py); with ``shadow``, the emulated twin of each external service
+    beside it (hil/bringup/shadow.py)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_json(out_dir / "scenario.json", to_mapping(sc))
+    opts = RunOptions(
+        out_dir=out_dir,
+        progress=progress,
+        external=external,
+        wait_external_s=wait_s,
+        groups=groups,
+    )
+    if prefix:
+        opts = replace(opts, prefix=prefix)
+    if listen:
+        opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
+    if secure:
+        opts = replace(opts, secure=True, keys_dir=keys)
+    meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
+    view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    try:
+        with (
+            recording_run(record, opts, meta, view=view) as rec_opts,
+            viewing_run(view_port, rec_opts, live, view_host) as view_opts,
+            _shadowed(shadow, external, view_opts) as run_opts,
+        ):
+            rec = run_scenario(sc, run_opts)
+        doc = write_results(sc, rec, out_dir, external, extra={"secure": secure})
+    except BaseException as exc:  # cut short (signal, stall, crash): say so, then go on failing
+        reason = cut_short_reason(exc)
+        dump_json(out_dir / "metrics.json", incomplete_document(sc, reason))
+        mark_run_json(out_dir, False, reason)
+        raise
+    mark_run_json(out_dir, doc["complete"], doc["reason"])
+    return doc
+
+
