@@ -14,12 +14,14 @@ $(BIN)/hil: pyproject.toml
 run: $(BIN)/hil  ## the default emulation: nominal scenario, PD, lockstep, embedded Zenoh router
 	$(BIN)/hil run nominal --out runs/nominal
 
-test: $(BIN)/hil  ## the whole test suite (unit and multi-process)
+test: $(BIN)/hil  ## the import contracts (docs/architecture.md), then every test
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 lint: $(BIN)/hil
 	$(BIN)/ruff check shared services hil tests examples scripts
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 bench: $(BIN)/hil
 	$(BIN)/hil bench

@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import subprocess
+import sys
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import replace
@@ -73,6 +75,21 @@ def scenario(name: str = "nominal", **changes: object) -> Scenario:
 @pytest.fixture
 def out_dir(tmp_path: Path) -> Path:
     return tmp_path / "run"
+
+
+@pytest.fixture(scope="session")
+def nominal_cli_run(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """``hil run nominal --controller pd`` (100 s, lockstep) as a user types it, run once for
+    the tests that judge it (its results, and the behaviour digests); (process, OUT)."""
+    cwd = tmp_path_factory.mktemp("nominal_cli")
+    out = cwd / "nominal"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "run", "nominal", "--controller", "pd", "--out", str(out)],
+        cwd=cwd, capture_output=True, text=True, timeout=300.0, check=False,
+    )  # fmt: skip
+    return proc, out
 
 
 class FakeBus:

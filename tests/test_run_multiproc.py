@@ -33,16 +33,10 @@ from tests.conftest import FakeBus, scenario, service_pids
 pytestmark = pytest.mark.multiproc
 
 
-def _hil(*args: str, cwd: Path, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "hil", *args], cwd=cwd, capture_output=True, text=True,
-        timeout=timeout, check=False,
-    )
-
-
-def test_hil_run_nominal_pd_reaches_cone_and_stays(tmp_path: Path, no_orphans: None) -> None:
-    out = tmp_path / "nominal"
-    proc = _hil("run", "nominal", "--controller", "pd", "--out", str(out), cwd=tmp_path)
+def test_hil_run_nominal_pd_reaches_cone_and_stays(
+    nominal_cli_run: tuple[subprocess.CompletedProcess[str], Path], no_orphans: None
+) -> None:
+    proc, out = nominal_cli_run  # `hil run nominal --controller pd --out OUT` (conftest.py)
     assert proc.returncode == 0, proc.stderr
     assert "cone arrival t_a" in proc.stdout  # the summary table
     m = json.loads((out / "metrics.json").read_text())
