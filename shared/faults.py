@@ -694,7 +694,7 @@ def aggregate_fault_counts(statuses: Iterable[Mapping[str, Any]]) -> dict[str, d
 def link_outage_s(t: npt.ArrayLike, in_cone: npt.ArrayLike, link_up: npt.ArrayLike) -> float | None:
     """Time (s) the optical link was down after the first cone arrival.
 
-    Samples hold until the next one (left rectangles, as in :mod:`hil.metrics`). None if the
+    Samples hold until the next one (left rectangles, as in :mod:`hil.results.metrics`). None if the
     AUV never reached the cone.
     """
     ts = np.asarray(t, dtype=float)

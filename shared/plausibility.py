@@ -310,7 +310,7 @@ OUTPUT_IDS: dict[str, frozenset[int]] = _output_ids()
 def done_code(who: str, done: Any, prev: Any, max_tick: int, dt_s: float) -> str | None:
     """:func:`done_plausible` for a decoded Done from ``who`` (``prev``: the last one accepted
     from it, or None), plus: it counts only topics ``who`` publishes. The one check that both
-    the services (shared/runtime.py) and the harness (hil/guard.py) apply."""
+    the services (shared/runtime.py) and the harness (hil/trust/guard.py) apply."""
     counts = done.counts()
     code = done_plausible(
         done.tick,

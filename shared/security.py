@@ -145,7 +145,7 @@ def clock_master_role() -> Role:
 
 def tool_role(name: str) -> Role:
     """A read-only tool: every topic, liveliness and status, and the router's admin-space
-    summary (the recorder's round trip, hil/record.py); it puts nothing."""
+    summary (the recorder's round trip, hil/observe/recorder.py); it puts nothing."""
     return Role(
         name=name, subscribe=("**",), query=("status/*", "@/*/router"), watch=("alive/*",)
     )

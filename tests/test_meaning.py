@@ -1,4 +1,4 @@
-"""hil/meaning.py: the checks of meaning on synthetic runs, each fault diagnosed by name.
+"""hil/bringup/meaning.py: the checks of meaning on synthetic runs, each fault diagnosed by name.
 
 Unit level, no processes: truth, buffers, fixes and commands are made here (seeded), the faulty
 devices are the correct output changed the way a real fault would change it.

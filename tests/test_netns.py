@@ -1,5 +1,5 @@
 """Separate hosts: router and harness in one network namespace, two services and an external
-device in others, joined by veth pairs the test makes itself (hil/netns.py), realtime and
+device in others, joined by veth pairs the test makes itself (hil/harness/netns.py), realtime and
 ``--secure`` (listening beyond loopback turns it on): every link is mutual TLS with a key set
 the test enrols (`hil keys init --host` for each namespace's address), and each identity may
 put only its own outputs.

@@ -29,7 +29,7 @@ class ModemConfig:
 
     optical: OpticalLinkConfig = field(default_factory=OpticalLinkConfig)
     queue_limit_bytes: int = 64 << 20
-    # Set from the scenario's top-level `offload` section (hil.scenario.service_config).
+    # Set from the scenario's top-level `offload` section (hil.harness.scenario.service_config).
     offload: OffloadConfig = field(default_factory=OffloadConfig)
 
     def __post_init__(self) -> None:
