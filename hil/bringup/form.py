@@ -109,54 +109,71 @@ def check_topic(
 ) -> tuple[list[Check], list[tuple[float, Message]]]:
     """The generic checks of one output topic."""
     key = topic.suffix
-    out: list[Check] = []
     if not items:
-        if topic.rate_hz > 0:
-            out.append(Check(False, f"{key} received", f"no message in {listened_s:.1f} s"))
-        else:
-            out.append(Check(None, f"{key} received", "none (sent on demand only)"))
-        return out, []
+        return [_check_received(topic, listened_s)], []
     good, bad = _decoded(topic, items)
-    n = len(items)
-    if bad:
-        out.append(
-            Check(
-                False,
-                f"{key} decode",
-                f"{len(bad)} of {n} rejected as {topic.message.__name__}; last: {bad[-1]}",
-            )
-        )
-    else:
-        out.append(Check(True, f"{key} decode", f"{n} of {n} decode as {topic.message.__name__}"))
+    out = [_check_decode(topic, len(items), bad)]
     if topic.rate_hz > 0:
-        if clock == "lockstep":
-            times = [m.t_s for _, m in good]
-            basis = "simulated time (lockstep)"
-        else:
-            times = [t for t, _ in items]
-            basis = "wall clock"
-        min_n = max(3, math.ceil(topic.rate_hz) + 1)
-        if len(times) < min_n or times[-1] <= times[0]:
-            out.append(
-                Check(
-                    None,
-                    f"{key} rate",
-                    f"{len(times)} messages: too few to measure (listen longer)",
-                )
-            )
-        else:
-            rate = (len(times) - 1) / (times[-1] - times[0])
-            err = abs(rate - topic.rate_hz) / topic.rate_hz
-            text = (
-                f"{rate:.2f} Hz ({basis}), nominal {topic.rate_hz:g} Hz ± {100 * tolerance:.0f} %"
-            )
-            out.append(Check(err <= tolerance, f"{key} rate", text))
+        out.append(_check_rate(topic, items, good, clock, tolerance))
     seqs = [m.seq for _, m in good]
+    out.append(_check_seq(key, seqs))
+    out.append(_check_time(key, [m.t_s for _, m in good], seqs))
+    return out, good
+
+
+def _check_received(topic: Topic, listened_s: float) -> Check:
+    """``received`` when nothing came: a FAIL for a topic with a rate, else a SKIP."""
+    key = topic.suffix
+    if topic.rate_hz > 0:
+        return Check(False, f"{key} received", f"no message in {listened_s:.1f} s")
+    return Check(None, f"{key} received", "none (sent on demand only)")
+
+
+def _check_decode(topic: Topic, n: int, bad: list[str]) -> Check:
+    """``decode``: all ``n`` messages decode, or how many did not (``bad``: their errors)."""
+    key, name = topic.suffix, topic.message.__name__
+    if bad:
+        return Check(
+            False, f"{key} decode", f"{len(bad)} of {n} rejected as {name}; last: {bad[-1]}"
+        )
+    return Check(True, f"{key} decode", f"{n} of {n} decode as {name}")
+
+
+def _check_rate(
+    topic: Topic,
+    items: list[tuple[float, bytes]],
+    good: list[tuple[float, Message]],
+    clock: str,
+    tolerance: float,
+) -> Check:
+    """``rate``: the mean rate against the nominal one, over the headers' simulated time in
+    lockstep (a lockstep run goes as fast as it can, so arrival times say nothing of the rate)
+    and over arrival times in realtime."""
+    key = topic.suffix
+    if clock == "lockstep":
+        times = [m.t_s for _, m in good]
+        basis = "simulated time (lockstep)"
+    else:
+        times = [t for t, _ in items]
+        basis = "wall clock"
+    min_n = max(3, math.ceil(topic.rate_hz) + 1)
+    if len(times) < min_n or times[-1] <= times[0]:
+        return Check(
+            None, f"{key} rate", f"{len(times)} messages: too few to measure (listen longer)"
+        )
+    rate = (len(times) - 1) / (times[-1] - times[0])
+    err = abs(rate - topic.rate_hz) / topic.rate_hz
+    text = f"{rate:.2f} Hz ({basis}), nominal {topic.rate_hz:g} Hz ± {100 * tolerance:.0f} %"
+    return Check(err <= tolerance, f"{key} rate", text)
+
+
+def _check_seq(key: str, seqs: list[int]) -> Check:
+    """``seq``: sequence numbers go up by exactly one (gaps, repeats and reordering fail)."""
     gaps = [(a, b) for a, b in itertools.pairwise(seqs) if b > a + 1]
     back = [(a, b) for a, b in itertools.pairwise(seqs) if b <= a]
     if not seqs:
-        out.append(Check(None, f"{key} seq", "nothing decoded"))
-    elif gaps or back:
+        return Check(None, f"{key} seq", "nothing decoded")
+    if gaps or back:
         parts = []
         if gaps:
             lost = sum(b - a - 1 for a, b in gaps)
@@ -165,26 +182,25 @@ def check_topic(
             )
         if back:
             parts.append(f"{len(back)} went back or repeated, first {back[0][0]} -> {back[0][1]}")
-        out.append(Check(False, f"{key} seq", "; ".join(parts)))
-    else:
-        out.append(Check(True, f"{key} seq", f"{seqs[0]} .. {seqs[-1]}, consecutive"))
-    ts = [m.t_s for _, m in good]
+        return Check(False, f"{key} seq", "; ".join(parts))
+    return Check(True, f"{key} seq", f"{seqs[0]} .. {seqs[-1]}, consecutive")
+
+
+def _check_time(key: str, ts: list[float], seqs: list[int]) -> Check:
+    """``time``: header times ``ts`` strictly increase (``seqs``, the same messages' numbers,
+    name the first offender)."""
     stuck = [i for i in range(1, len(ts)) if ts[i] <= ts[i - 1]]
     if not ts:
-        out.append(Check(None, f"{key} time", "nothing decoded"))
-    elif stuck:
+        return Check(None, f"{key} time", "nothing decoded")
+    if stuck:
         i = stuck[0]
-        out.append(
-            Check(
-                False,
-                f"{key} time",
-                f"{len(stuck)} not increasing; first t_s {ts[i - 1]:.6f} -> {ts[i]:.6f} "
-                f"(seq {seqs[i]})",
-            )
+        return Check(
+            False,
+            f"{key} time",
+            f"{len(stuck)} not increasing; first t_s {ts[i - 1]:.6f} -> {ts[i]:.6f} "
+            f"(seq {seqs[i]})",
         )
-    else:
-        out.append(Check(True, f"{key} time", f"t_s {ts[0]:.3f} .. {ts[-1]:.3f} s, increasing"))
-    return out, good
+    return Check(True, f"{key} time", f"t_s {ts[0]:.3f} .. {ts[-1]:.3f} s, increasing")
 
 
 def check_buffers(good: list[tuple[float, Message]], expect: Expect) -> list[Check]:

@@ -5,9 +5,14 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.commands import COMMANDS
+
+if TYPE_CHECKING:  # the scenario module is imported only once the run starts
+    from hil.harness.scenario import Scenario
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -21,6 +26,17 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "and write metrics.json, series.csv, figure.png and the logs to --out."
         ),
     )
+    _add_scenario_arguments(p)
+    _add_device_arguments(p)
+    _add_network_arguments(p)
+    _add_view_arguments(p)
+    _add_process_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """The scenario and what overrides it: control law, clock, seed, duration; where
+    results go."""
     p.add_argument(
         "scenario",
         help="a YAML file, or a built-in name such as nominal (`hil scenarios` lists them all)",
@@ -37,6 +53,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _add_device_arguments(p: argparse.ArgumentParser) -> None:
+    """Outside devices (``--external``, ``--wait``, ``--shadow``) and recording."""
     p.add_argument(
         "--external",
         metavar="NAME[,NAME...]",
@@ -56,6 +76,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "OUT/shadow.json and OUT/shadow.png: per output field, max and RMS difference and when "
         "they first part",
     )
+
+
+def _add_network_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the run's router listens and how links are secured."""
     p.add_argument(
         "--listen",
         action="append",
@@ -79,6 +103,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="--secure with an enrolled key folder (`hil keys init DIR`); default: a fresh "
         "set in OUT/keys/",
     )
+
+
+def _add_view_arguments(p: argparse.ArgumentParser) -> None:
+    """Live viewing in Foxglove: ``--view`` and where it listens."""
     p.add_argument(
         "--view",
         nargs="?",
@@ -94,6 +122,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="ADDR",
         help="where --view listens (default 127.0.0.1: this machine only)",
     )
+
+
+def _add_process_arguments(p: argparse.ArgumentParser) -> None:
+    """The run's key prefix and its process layout (``--group``)."""
     p.add_argument(
         "--prefix",
         metavar="NAME",
@@ -108,7 +140,6 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "process; default: the scenario's `processes` section, else one process per service). "
         "The series is the same; monitor, record, check and --external keep working",
     )
-    p.set_defaults(func=run)
 
 
 def decide_secure(flag: bool | None, listen: tuple[str, ...], keys: Path | None) -> bool:
@@ -186,52 +217,104 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"hil run: {problem}", file=sys.stderr)
         return 2
-    from hil.harness.options import RunError, parse_external
-    from hil.harness.run_dir import default_out
-    from hil.harness.scenario import apply_cli, load_scenario
-    from hil.results.summary import summary_table
-    from hil.studies.run import execute
-    from shared.config import ConfigError
-
     try:
-        external = parse_external(args.external)
-    except ValueError as exc:
-        print(f"hil run: --external: {exc}", file=sys.stderr)
+        plan = _plan(args)
+    except _UsageError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
         return 2
-    if args.shadow and not external:
-        print("hil run: --shadow needs --external NAME (a twin shadows a device)", file=sys.stderr)
-        return 2
+    print(
+        f"hil run: {plan.sc.name}, {plan.sc.clock} clock ({plan.why})", file=sys.stderr, flush=True
+    )
+    # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
+    # stopped and metrics.json says the run was cut short.
+    signal.signal(signal.SIGTERM, _terminated)
+    return _execute(args, plan)
+
+
+class _UsageError(Exception):
+    """A command line that cannot run; the message follows ``hil run: `` (exit status 2)."""
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What the command line resolved to, before anything starts."""
+
+    sc: Scenario
+    external: tuple[str, ...]
+    groups: tuple[tuple[str, ...], ...] | None
+    out: Path
+    secure: bool
+    why: str  # why this clock, for the run's first line
+
+
+def _plan(args: argparse.Namespace) -> _Plan:
+    """The scenario, external services, process groups, output folder and security of the
+    run, checked in the order the errors are reported; may set ``args.clock`` (the default
+    with --external). Raises :class:`_UsageError`."""
+    from hil.harness.run_dir import default_out
+
+    external = _external(args)
     why = "--clock"
     if external and args.clock is None:
         args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
         why = "the default with --external: an outside device keeps its own time"
+    sc = _scenario(args)
+    if args.prefix is not None and (not args.prefix or "/" in args.prefix):
+        raise _UsageError(f"--prefix {args.prefix!r}: one key chunk, no '/'")
+    groups = _groups(args)
+    out = args.out or default_out(sc.name)
+    secure = _secure(args)
+    if args.clock is None:
+        why = f"scenario {sc.name!r}'s clock; --clock to choose"
+    return _Plan(sc, external, groups, out, secure, why)
+
+
+def _external(args: argparse.Namespace) -> tuple[str, ...]:
+    """The --external services; --shadow needs at least one."""
+    from hil.harness.options import parse_external
+
     try:
-        sc = apply_cli(
+        external = parse_external(args.external)
+    except ValueError as exc:
+        raise _UsageError(f"--external: {exc}") from exc
+    if args.shadow and not external:
+        raise _UsageError("--shadow needs --external NAME (a twin shadows a device)")
+    return external
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario with the command line's overrides (controller, clock, seed, duration)."""
+    from hil.harness.scenario import apply_cli, load_scenario
+    from shared.config import ConfigError
+
+    try:
+        return apply_cli(
             load_scenario(args.scenario), args.controller, args.clock, args.seed, args.duration
         )
     except ConfigError as exc:
-        print(f"hil run: bad scenario: {exc}", file=sys.stderr)
-        return 2
+        raise _UsageError(f"bad scenario: {exc}") from exc
     except ValueError as exc:  # a command-line override out of range (__post_init__)
-        print(f"hil run: bad option: {exc}", file=sys.stderr)
-        return 2
-    if args.prefix is not None and (not args.prefix or "/" in args.prefix):
-        print(f"hil run: --prefix {args.prefix!r}: one key chunk, no '/'", file=sys.stderr)
-        return 2
-    groups = None
-    if args.group:
-        from hil.harness.scenario import normalize_groups
+        raise _UsageError(f"bad option: {exc}") from exc
 
-        try:
-            groups = normalize_groups([g.split(",") for g in args.group])
-        except ValueError as exc:
-            print(f"hil run: --group: {exc}", file=sys.stderr)
-            return 2
-    out = args.out or default_out(sc.name)
+
+def _groups(args: argparse.Namespace) -> tuple[tuple[str, ...], ...] | None:
+    """The --group process layout, or None for the scenario's."""
+    if not args.group:
+        return None
+    from hil.harness.scenario import normalize_groups
+
+    try:
+        return normalize_groups([g.split(",") for g in args.group])
+    except ValueError as exc:
+        raise _UsageError(f"--group: {exc}") from exc
+
+
+def _secure(args: argparse.Namespace) -> bool:
+    """Whether the run is secured (:func:`decide_secure`), refusing --keys without it and
+    warning when a wildcard address meets an ephemeral key set."""
     secure = decide_secure(args.secure, tuple(args.listen), args.keys)
     if args.keys is not None and not secure:
-        print("hil run: --keys needs --secure (turned off by --no-secure)", file=sys.stderr)
-        return 2
+        raise _UsageError("--keys needs --secure (turned off by --no-secure)")
     hosts = {e: e.split("/", 1)[-1].rsplit(":", 1)[0] for e in args.listen}
     wildcard = [e for e, h in hosts.items() if h in ("0.0.0.0", "[::]")]
     if secure and args.keys is None and wildcard:
@@ -241,27 +324,32 @@ def run(args: argparse.Namespace) -> int:
             "address, or make the keys with `hil keys init DIR --host ADDRESS` and use --keys",
             file=sys.stderr,
         )
-    if args.clock is None:
-        why = f"scenario {sc.name!r}'s clock; --clock to choose"
-    print(f"hil run: {sc.name}, {sc.clock} clock ({why})", file=sys.stderr, flush=True)
-    # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
-    # stopped and metrics.json says the run was cut short.
-    signal.signal(signal.SIGTERM, _terminated)
+    return secure
+
+
+def _execute(args: argparse.Namespace, plan: _Plan) -> int:
+    """Run the plan and print its summary; the exit status (1: failed or incomplete, 130 and
+    143: interrupted by Ctrl-C or SIGTERM)."""
+    from hil.harness.options import RunError
+    from hil.results.summary import summary_table
+    from hil.studies.run import execute
+
+    out = plan.out
     try:
         doc = execute(
-            sc,
+            plan.sc,
             out,
             progress=not args.quiet,
-            external=external,
+            external=plan.external,
             wait_s=args.wait,
             record=args.record,
             listen=tuple(args.listen),
-            secure=secure,
+            secure=plan.secure,
             keys=args.keys,
             view_port=args.view,
             view_host=args.view_host,
             shadow=args.shadow,
-            groups=groups,
+            groups=plan.groups,
             prefix=args.prefix,
         )
     except RunError as exc:
@@ -274,7 +362,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # e.g. the output folder vanished or filled up during the run
         print(f"hil run: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    if secure:
+    if plan.secure:
         print(f"  --secure: mutual TLS and access control (policy in {out}/acl.json)")
     print(summary_table(doc))
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")

@@ -12,7 +12,7 @@ import queue
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -28,6 +28,93 @@ from shared.security import SecurityConfig
 
 _ALIVE = "\x00alive"
 _GONE = "\x00gone"
+
+
+class _RunLink:
+    """The recorder's own Zenoh session on a run: joins it, hands every sample under
+    ``key_expr`` (and, with ``alive``, each service coming or going) to ``put`` as
+    ``(key, payload, receive time ns)``, and leaves.
+
+    Parameters
+    ----------
+    cfg : BusConfig
+        Peer mode, the run's locators, prefix, vehicle and security.
+    key_expr : str
+        What to subscribe to.
+    """
+
+    def __init__(self, cfg: BusConfig, key_expr: str) -> None:
+        self.cfg = cfg
+        self.key_expr = key_expr
+        self.session: zenoh.Session | None = None
+        self._sub: Any = None
+        self._alive_sub: Any = None
+
+    def open(self, put: Callable[[tuple[str, bytes, int]], None], alive: bool) -> None:
+        """Connect, subscribe, and make sure the router routes to us before returning."""
+        self.session = zenoh.open(zenoh_config(self.cfg))
+        deadline = time.monotonic() + 3.0
+        info = self.session.info
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() > deadline:  # a peer session retries silently
+                raise RuntimeError(f"nothing answers at {', '.join(self.cfg.connect)}")
+            time.sleep(0.01)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._sub = self.session.declare_subscriber(self.key_expr, on_sample)
+        if alive:
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                up = sample.kind == zenoh.SampleKind.PUT
+                put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
+
+            self._alive_sub = self.session.liveliness().declare_subscriber(
+                alive_key(self.cfg.prefix, self.cfg.vehicle, "*"), on_alive, history=True
+            )
+        self._barrier()
+        if self._wait_linked():
+            self._barrier()
+
+    def _barrier(self) -> None:
+        """A round trip to the router: it has processed our subscription when it answers."""
+        assert self.session is not None
+        for zid in self.session.info.routers_zid():
+            for _reply in self.session.get(f"@/{zid}/router", timeout=2.0):
+                pass
+
+    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
+        """Wait until this session has a direct link to every service that answers its status
+        query (peers publish to each other directly: until the link is up, a service may not
+        yet know of our subscription and its first messages would miss us). Returns whether
+        there were services to wait for."""
+        assert self.session is not None
+        info = self.session.info
+        key = status_key(self.cfg.prefix, self.cfg.vehicle, "*")
+        deadline = time.monotonic() + timeout_s
+        zids = {str(r["zid"]) for r in query_json(self.session, key, 1.0) if r.get("zid")}
+        while zids and time.monotonic() < deadline:
+            if zids <= {str(z) for z in info.peers_zid()}:
+                break
+            time.sleep(0.01)
+        return bool(zids)
+
+    def unsubscribe(self) -> None:
+        """Stop taking samples in (the session stays open)."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
+            self._alive_sub = None
+
+    def close(self) -> None:
+        """Close the session."""
+        if self.session is not None:
+            self.session.close()
+            self.session = None
 
 
 class Recorder:
@@ -72,8 +159,7 @@ class Recorder:
         self.meta = {"prefix": prefix, "vehicle": vehicle, "locator": ",".join(self.connect)}
         self.meta.update(metadata or {})
         self._q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
-        self._session: zenoh.Session | None = None
-        self._sub: Any = None
+        self._link: _RunLink | None = None
         self._thread: threading.Thread | None = None
         self._stream: IO[bytes] | None = None
         self._log: McapLog | None = None
@@ -88,7 +174,6 @@ class Recorder:
         )
         self.view_s = 0.0  # CPU time spent converting and writing the decoded channels
         self._epoch_ns = time.time_ns()
-        self._alive_sub: Any = None
         self.closing = False  # set once the run is being stopped: services leaving is expected
 
     @property
@@ -112,57 +197,10 @@ class Recorder:
             connect=self.connect,
             security=self.security,
         )
-        self._session = zenoh.open(zenoh_config(cfg))
-        deadline = time.monotonic() + 3.0
-        info = self._session.info
-        while not (list(info.routers_zid()) or list(info.peers_zid())):
-            if time.monotonic() > deadline:  # a peer session retries silently
-                raise RuntimeError(f"nothing answers at {', '.join(self.connect)}")
-            time.sleep(0.01)
-        put = self._q.put
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-        self._sub = self._session.declare_subscriber(self.key_expr, on_sample)
-        if self.view is not None:
-
-            def on_alive(sample: zenoh.Sample) -> None:
-                name = str(sample.key_expr).rsplit("/", 1)[-1]
-                up = sample.kind == zenoh.SampleKind.PUT
-                put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
-
-            self._alive_sub = self._session.liveliness().declare_subscriber(
-                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
-            )
-        self._barrier()
-        if self._wait_linked():
-            self._barrier()
+        self._link = _RunLink(cfg, self.key_expr)
+        self._link.open(self._q.put, alive=self.view is not None)
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
-
-    def _barrier(self) -> None:
-        """A round trip to the router: it has processed our subscription when it answers."""
-        assert self._session is not None
-        for zid in self._session.info.routers_zid():
-            for _reply in self._session.get(f"@/{zid}/router", timeout=2.0):
-                pass
-
-    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
-        """Wait until this session has a direct link to every service that answers its status
-        query (peers publish to each other directly: until the link is up, a service may not
-        yet know of our subscription and its first messages would miss us). Returns whether
-        there were services to wait for."""
-        assert self._session is not None
-        info = self._session.info
-        key = status_key(self.prefix, self.vehicle, "*")
-        deadline = time.monotonic() + timeout_s
-        zids = {str(r["zid"]) for r in query_json(self._session, key, 1.0) if r.get("zid")}
-        while zids and time.monotonic() < deadline:
-            if zids <= {str(z) for z in info.peers_zid()}:
-                break
-            time.sleep(0.01)
-        return bool(zids)
 
     def _write_loop(self) -> None:
         assert self._log is not None
@@ -223,12 +261,8 @@ class Recorder:
 
     def stop(self) -> int:
         """Stop receiving, write everything queued, close the file; returns the message count."""
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
-        if self._alive_sub is not None:
-            self._alive_sub.undeclare()
-            self._alive_sub = None
+        if self._link is not None:
+            self._link.unsubscribe()
         if self._thread is not None:
             self._q.put(None)
             self._thread.join(timeout=30.0)
@@ -238,9 +272,9 @@ class Recorder:
         if self._stream is not None:
             self._stream.close()
             self._stream = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        if self._link is not None:
+            self._link.close()
+            self._link = None
         return self._received
 
 

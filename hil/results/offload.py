@@ -77,36 +77,15 @@ def data_metrics(
     growth: list[tuple[float, int]] = tx["growth"]  # type: ignore[assignment]
 
     offered = sum(int(tr["size"]) for tr in transfers.values())
-    seen: set[tuple[int, int]] = set()
-    dup = 0
-    delivered = 0
-    for tid, idx, n, _ta, _td in deliveries:
-        if (tid, idx) in seen:
-            dup += 1
-            continue
-        seen.add((tid, idx))
-        delivered += n
-    lost = 0
-    for tid, frames in acked.items():
-        tr = transfers.get(tid)
-        for idx in frames:
-            if (tid, idx) not in seen and idx not in held.get(tid, set()):
-                lost += _frame_len(tr, idx) if tr is not None else 0
+    seen, delivered, dup = _delivered(deliveries)
+    lost = _lost(transfers, acked, held, seen)
     senders = _incarnations("modem", statuses, retired)
     receivers = _incarnations("ship_modem", statuses, retired)
 
     def total(items: list[Mapping[str, Any]], key: str) -> int:
         return int(sum(int(s.get(key, 0)) for s in items))
 
-    t0 = next((tg for tg, size in growth if size > 0), None)
-    t1 = max((d[4] for d in deliveries), default=None)
-    goodput = cap = window = None
-    if t0 is not None and t1 is not None and t1 > t0:
-        window = t1 - t0
-        goodput = 8.0 * delivered / window
-        tt = np.asarray(t, dtype=float)
-        sel = (tt >= t0) & (tt <= t1)
-        cap = float(np.mean(np.asarray(capacity_bps, dtype=float)[sel])) if sel.any() else None
+    window, goodput, cap = _throughput(growth, deliveries, delivered, t, capacity_bps)
     lat = np.array([td - ta for _tid, _i, _n, ta, td in deliveries], dtype=float)
     n_verified = sum(1 for v in verdicts.values() if v == 1)
     n_failed = sum(1 for v in verdicts.values() if v == 2)
@@ -138,6 +117,62 @@ def data_metrics(
     }
 
 
+def _delivered(
+    deliveries: list[tuple[int, int, int, float, float]],
+) -> tuple[set[tuple[int, int]], int, int]:
+    """The distinct frames delivered, as (transfer id, index), their bytes, and how many
+    delivery records repeated a frame already delivered."""
+    seen: set[tuple[int, int]] = set()
+    dup = 0
+    delivered = 0
+    for tid, idx, n, _ta, _td in deliveries:
+        if (tid, idx) in seen:
+            dup += 1
+            continue
+        seen.add((tid, idx))
+        delivered += n
+    return seen, delivered, dup
+
+
+def _lost(
+    transfers: Mapping[int, Mapping[str, Any]],
+    acked: Mapping[int, set[int]],
+    held: Mapping[int, set[int]],
+    seen: set[tuple[int, int]],
+) -> int:
+    """Bytes of the frames the AUV saw acknowledged that the ship neither delivered
+    (``seen``) nor holds: the one way the ARQ can lose data."""
+    lost = 0
+    for tid, frames in acked.items():
+        tr = transfers.get(tid)
+        for idx in frames:
+            if (tid, idx) not in seen and idx not in held.get(tid, set()):
+                lost += _frame_len(tr, idx) if tr is not None else 0
+    return lost
+
+
+def _throughput(
+    growth: list[tuple[float, int]],
+    deliveries: list[tuple[int, int, int, float, float]],
+    delivered: int,
+    t: Any,
+    capacity_bps: Any,
+) -> tuple[float | None, float | None, float | None]:
+    """``window_s``, ``goodput_bps`` and ``capacity_bps`` (the link series averaged over the
+    window), the window running from the first byte offered to the last delivered; None
+    when there is no such window."""
+    t0 = next((tg for tg, size in growth if size > 0), None)
+    t1 = max((d[4] for d in deliveries), default=None)
+    goodput = cap = window = None
+    if t0 is not None and t1 is not None and t1 > t0:
+        window = t1 - t0
+        goodput = 8.0 * delivered / window
+        tt = np.asarray(t, dtype=float)
+        sel = (tt >= t0) & (tt <= t1)
+        cap = float(np.mean(np.asarray(capacity_bps, dtype=float)[sel])) if sel.any() else None
+    return window, goodput, cap
+
+
 def data_series(journal_dir: Path) -> dict[str, Any]:
     """Cumulative offered and delivered bytes over time (for the figure)."""
     tx = sender_log(read_records(journal_dir / "modem.journal"))
@@ -165,14 +200,21 @@ def panel_data(a: Any, ds: Mapping[str, Any], data: Mapping[str, Any]) -> None:
     """Offered and delivered data over time (MB) and the backlog between them."""
     a.step(ds["t_offered"], ds["offered"] / 1e6, where="post", color="tab:gray", label="offered")
     a.step(
-        ds["t_delivered"], ds["delivered"] / 1e6, where="post", color="tab:green",
+        ds["t_delivered"],
+        ds["delivered"] / 1e6,
+        where="post",
+        color="tab:green",
         label="delivered (in order, once)",
     )
     gp, cap = data.get("goodput_bps"), data.get("capacity_bps")
     if gp is not None and cap is not None:
         a.text(
-            0.02, 0.95, f"goodput {gp / 1e6:.1f} Mbit/s, capacity {cap / 1e6:.1f} Mbit/s",
-            transform=a.transAxes, va="top", fontsize=8,
+            0.02,
+            0.95,
+            f"goodput {gp / 1e6:.1f} Mbit/s, capacity {cap / 1e6:.1f} Mbit/s",
+            transform=a.transAxes,
+            va="top",
+            fontsize=8,
         )
     a.set_xlabel("t (s)")
     a.set_ylabel("MB")

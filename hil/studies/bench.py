@@ -412,25 +412,46 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     }
     out_dir.mkdir(parents=True, exist_ok=True)
 
+    _measure_inproc(doc, lockstep_s, progress)
+    laws: tuple[Literal["pd", "mpc"], ...] = ("pd", "mpc")
+    for law in laws:
+        _measure_lockstep(doc, law, lockstep_s, out_dir, progress)
+    _measure_hops(doc, n_hops, progress)
+    _measure_floors(doc, n_hops, bare_chain_s, stall_s, progress)
+    for law in laws:
+        _measure_realtime(doc, law, realtime_s, out_dir, progress)
+    _measure_layouts(doc, lockstep_s, realtime_s, out_dir, progress)
+    _measure_sweep(doc, 3.0 if quick else 30.0, (1,) if quick else (1, 2), out_dir, progress)
+    doc["machine"]["loadavg_end"] = list(os.getloadavg())
+    return doc
+
+
+def _measure_inproc(doc: dict[str, Any], lockstep_s: float, progress: bool) -> None:
+    """The compute floor: the PD scenario with every service in this process, no messaging."""
     _progress(progress, f"in-process reference, {lockstep_s:g} s PD ...")
     ref = run_inproc(_scenario("pd", "lockstep", lockstep_s))
     doc["inproc_wall_s"] = ref.wall_s
     doc["sim_s_inproc"] = ref.sim_s
     doc["inproc_cpu_us_per_tick"] = {k: round(v / ref.ticks * 1e6, 1) for k, v in ref.cpu_s.items()}
 
-    laws: tuple[Literal["pd", "mpc"], ...] = ("pd", "mpc")
-    for law in laws:
-        _progress(progress, f"lockstep {law}, {lockstep_s:g} s, separate processes ...")
-        rec, launcher_cpu = _run(
-            _scenario(law, "lockstep", lockstep_s), out_dir / f"lockstep-{law}"
-        )
-        sfx = "" if law == "pd" else "_mpc"
-        doc[f"rtf_lockstep_{law}"] = rec.sim_s / rec.wall_s
-        doc[f"wall_lockstep_{law}_s"] = rec.wall_s
-        doc[f"cpu_s_per_sim_s{sfx}"] = _cpu_per_sim_s(rec, launcher_cpu)
-        if law == "pd":
-            doc["overhead_ratio"] = rec.wall_s / ref.wall_s
 
+def _measure_lockstep(
+    doc: dict[str, Any], law: Literal["pd", "mpc"], lockstep_s: float, out_dir: Path, progress: bool
+) -> None:
+    """Lockstep rtf, wall time and CPU per simulated second of ``law`` in separate processes;
+    for PD also the overhead over the in-process run (already in ``doc``)."""
+    _progress(progress, f"lockstep {law}, {lockstep_s:g} s, separate processes ...")
+    rec, launcher_cpu = _run(_scenario(law, "lockstep", lockstep_s), out_dir / f"lockstep-{law}")
+    sfx = "" if law == "pd" else "_mpc"
+    doc[f"rtf_lockstep_{law}"] = rec.sim_s / rec.wall_s
+    doc[f"wall_lockstep_{law}_s"] = rec.wall_s
+    doc[f"cpu_s_per_sim_s{sfx}"] = _cpu_per_sim_s(rec, launcher_cpu)
+    if law == "pd":
+        doc["overhead_ratio"] = rec.wall_s / doc["inproc_wall_s"]
+
+
+def _measure_hops(doc: dict[str, Any], n_hops: int, progress: bool) -> None:
+    """One-way 16 KB latency through shared.bus, between network namespaces, and bare."""
     _progress(progress, f"hop through shared.bus, {n_hops} x 16 KB ...")
     doc.update(measure_hop(n_hops))
     _progress(progress, f"hop between two network namespaces, {n_hops} x 16 KB ...")
@@ -440,6 +461,12 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     doc["hop_bare_us_p50"] = bare["hop_us"]["p50"]
     doc["hop_bare_us_p99"] = bare["hop_us"]["p99"]
 
+
+def _measure_floors(
+    doc: dict[str, Any], n_hops: int, bare_chain_s: float, stall_s: float, progress: bool
+) -> None:
+    """The floors from scripts/bench_bare.py: the bare sense-to-actuate chain, the bare
+    lockstep ring, and the platform's own scheduling noise."""
     _progress(
         progress,
         f"sense-to-actuate floor, four bare zenoh-python processes, {bare_chain_s:g} s ...",
@@ -463,42 +490,43 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
         "sleep_1ms_gap_ms_p99": stall["gap_ms"]["p99"],
     }
 
-    for law in laws:
-        _progress(progress, f"realtime {law}, {realtime_s:g} s, sense-to-actuate latency ...")
-        sc_rt = _scenario(law, "realtime", realtime_s)
-        rec, _ = _run(sc_rt, out_dir / f"realtime-{law}", trace=True)
-        acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
-        e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
-        points = trace_points(rec.statuses)
-        sfx = "" if law == "pd" else "_mpc"
-        lat = e2e["e2e_s"]
-        doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
-        doc[f"e2e_ms_p99{sfx}"] = _pct(lat, 99, 1e3)
-        periods = e2e["periods"]
-        # A period whose fix was invalid (e.g. gated by the Kalman filter) has no command at
-        # all: counted apart, as it says nothing about timing.
-        doc[f"deadline_miss_frac{sfx}"] = e2e["late"] / periods if periods else None
-        doc[f"e2e_detail{sfx}"] = {
-            "periods": periods,
-            "late": e2e["late"],
-            "no_command": e2e["missing"],
-            "localizer": {
-                k: rec.statuses.get("localizer", {}).get(k) for k in ("fixes", "valid", "gated")
-            },
-            "e2e_ms_max": _pct(lat, 100, 1e3),
-            # Buffers made past the newest truth (the ship's or plant's state came late),
-            # and the emulated DAQ's lag after each window's end (before e2e starts).
-            "acquisition_extrapolated": acq.get("extrapolated"),
-            "acquisition_lag_ms": sc_rt.acquisition.realtime_lag_s * 1e3,
-            "stages_ms": e2e_stages(points, WARMUP_S),
-            "timer_deadline_misses": {
-                n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
-            },
-        }
-    _measure_layouts(doc, lockstep_s, realtime_s, out_dir, progress)
-    _measure_sweep(doc, 3.0 if quick else 30.0, (1,) if quick else (1, 2), out_dir, progress)
-    doc["machine"]["loadavg_end"] = list(os.getloadavg())
-    return doc
+
+def _measure_realtime(
+    doc: dict[str, Any], law: Literal["pd", "mpc"], realtime_s: float, out_dir: Path, progress: bool
+) -> None:
+    """Realtime sense-to-actuate latency and deadline misses of ``law`` (separate processes),
+    with the detail: periods, the localizer's counts, the chain by stage, timer misses."""
+    _progress(progress, f"realtime {law}, {realtime_s:g} s, sense-to-actuate latency ...")
+    sc_rt = _scenario(law, "realtime", realtime_s)
+    rec, _ = _run(sc_rt, out_dir / f"realtime-{law}", trace=True)
+    acq, plant = rec.statuses.get("acquisition", {}), rec.statuses.get("plant", {})
+    e2e = e2e_from_traces(acq.get("trace_pub", []), plant.get("trace_rx", []), WARMUP_S)
+    points = trace_points(rec.statuses)
+    sfx = "" if law == "pd" else "_mpc"
+    lat = e2e["e2e_s"]
+    doc[f"e2e_ms_p50{sfx}"] = _pct(lat, 50, 1e3)
+    doc[f"e2e_ms_p99{sfx}"] = _pct(lat, 99, 1e3)
+    periods = e2e["periods"]
+    # A period whose fix was invalid (e.g. gated by the Kalman filter) has no command at
+    # all: counted apart, as it says nothing about timing.
+    doc[f"deadline_miss_frac{sfx}"] = e2e["late"] / periods if periods else None
+    doc[f"e2e_detail{sfx}"] = {
+        "periods": periods,
+        "late": e2e["late"],
+        "no_command": e2e["missing"],
+        "localizer": {
+            k: rec.statuses.get("localizer", {}).get(k) for k in ("fixes", "valid", "gated")
+        },
+        "e2e_ms_max": _pct(lat, 100, 1e3),
+        # Buffers made past the newest truth (the ship's or plant's state came late),
+        # and the emulated DAQ's lag after each window's end (before e2e starts).
+        "acquisition_extrapolated": acq.get("extrapolated"),
+        "acquisition_lag_ms": sc_rt.acquisition.realtime_lag_s * 1e3,
+        "stages_ms": e2e_stages(points, WARMUP_S),
+        "timer_deadline_misses": {
+            n: int(rec.statuses.get(n, {}).get("deadline_misses", 0)) for n in SERVICES
+        },
+    }
 
 
 def _ratio(a: Any, b: Any) -> float | None:
@@ -697,10 +725,6 @@ def table(doc: dict[str, Any]) -> str:
         f"at start, {m.get('loadavg_end', [0])[0]:.2f} at end"
     )
     return "\n".join(lines)
-
-
-
-
 
 
 def _main_role(argv: list[str]) -> int:
