@@ -189,7 +189,7 @@ class Recorder:
         self._epoch_ns = time.time_ns()
         if self.view is not None:
             self._log.metadata("view", {"epoch_ns": str(self._epoch_ns), "time": "epoch_ns + t_s"})
-        # Peer mode: reaches a run's router and a device that listens itself (hil/join.py).
+        # Peer mode: reaches a run's router and a device that listens itself (hil/harness/join.py).
         cfg = BusConfig(
             prefix=self.prefix,
             vehicle=self.vehicle,

@@ -124,7 +124,7 @@ CONTEXT_KEYS = (
 )
 """Floors measured in the same run, printed under the targets in the table."""
 
-BARE_SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench_bare.py"
+BARE_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "bench_bare.py"
 HOP_TOPIC = Topic(0, "bench_hop", "bench/hop", AcqBuffer, "bench", 1000.0)
 HOP_SAMPLES = 1000  # 4 x 1000 float32: a 16 KB AcqBuffer (16044 bytes on the wire)
 HOP_PERIOD_S = 0.001
