@@ -39,7 +39,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -47,6 +47,9 @@ from shared.bus import Bus, BusConfig, TopicPublisher, zenoh_config
 from shared.config import ConfigError, from_mapping, load_yaml
 from shared.protocol import TOPICS, Topic, done_key
 from shared.runtime import RuntimeConfig, Service
+
+if TYPE_CHECKING:
+    from shared.runtime import Runner
 
 log = logging.getLogger(__name__)
 
@@ -238,46 +241,39 @@ def _parse_members(argv: Sequence[str]) -> list[tuple[str, Path]]:
     return out
 
 
-def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -> int:
-    """Entry point of ``python -m services.group NAME=CONFIG ...``: run the named services in
-    this process (see the module docstring) until SIGTERM/SIGINT.
+def _load_members(
+    classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]
+) -> tuple[str, list[MemberConfig]]:
+    """The group's label (``a+b``) and its members' configurations, checked: known and
+    distinct services, one bus section for all.
 
-    The caller blocks SIGTERM and SIGINT before numpy and Zenoh start their threads."""
-    import signal
+    Raises
+    ------
+    ValueError, ConfigError, OSError
+        On a malformed argument, an unknown or repeated service, differing bus sections or an
+        unreadable or invalid config file.
+    """
+    pairs = _parse_members(argv)
+    unknown = [n for n, _ in pairs if n not in classes]
+    if unknown:
+        raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(classes)}")
+    members = [load_member(classes[n], p) for n, p in pairs]
+    bus_cfgs = {m.bus for m in members}
+    if len(bus_cfgs) != 1:
+        raise ValueError("the members' bus sections differ: a group has one session")
+    Group.check_names([m.cls for m in members])
+    return "+".join(n for n, _ in pairs), members
+
+
+def _start_members(
+    label: str, members: Sequence[MemberConfig]
+) -> tuple[Group, list[Runner]] | None:
+    """The group's session and one Runner per member on it (faults installed); None when
+    one cannot start (said on stderr, and everything started so far closed)."""
     import sys
 
-    from shared.runtime import Runner, _die_with_parent
+    from shared.runtime import Runner
 
-    usage = "usage: python -m services.group NAME=CONFIG [NAME=CONFIG ...]"
-    if not argv or argv[0] in ("-h", "--help"):
-        print(
-            usage + "\n\nRun several services in one process, linked in memory "
-            "(normally started by `hil run --group`).",
-            file=sys.stderr,
-        )
-        return 0 if argv else 2
-    try:
-        pairs = _parse_members(argv)
-        unknown = [n for n, _ in pairs if n not in classes]
-        if unknown:
-            raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(classes)}")
-        members = [load_member(classes[n], p) for n, p in pairs]
-        bus_cfgs = {m.bus for m in members}
-        if len(bus_cfgs) != 1:
-            raise ValueError("the members' bus sections differ: a group has one session")
-        Group.check_names([m.cls for m in members])
-    except (ValueError, ConfigError, OSError) as exc:
-        print(f"group: configuration error: {exc}", file=sys.stderr)
-        return 2
-    label = "+".join(n for n, _ in pairs)
-    _die_with_parent()
-    sys.setswitchinterval(GROUP_SWITCH_INTERVAL_S)
-    logging.basicConfig(
-        level=members[0].runtime.log_level,
-        format=f"%(asctime)s {label} %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
     bus_cfg = members[0].bus
     runners: list[Runner] = []
     group: Group | None = None
@@ -296,7 +292,15 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
             r.close()
         if group is not None:
             group.close()
-        return 1
+        return None
+    return group, runners
+
+
+def _serve(label: str, group: Group, runners: Sequence[Runner]) -> int:
+    """Run every member on a thread of its own until SIGTERM/SIGINT, or until one's loop
+    ends by itself (then 1, so the launcher sees it); close them and the group."""
+    import signal
+
     stop = threading.Event()
 
     def wait_signal() -> None:
@@ -324,6 +328,43 @@ def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -
         group.close()
     log.info("group %s stopped (%d messages handed over in memory)", label, group.links.delivered)
     return 1 if died else 0
+
+
+def group_main(classes: Mapping[str, type[Service[Any]]], argv: Sequence[str]) -> int:
+    """Entry point of ``python -m services.group NAME=CONFIG ...``: run the named services in
+    this process (see the module docstring) until SIGTERM/SIGINT.
+
+    The caller blocks SIGTERM and SIGINT before numpy and Zenoh start their threads."""
+    import signal
+    import sys
+
+    from shared.runtime import _die_with_parent
+
+    usage = "usage: python -m services.group NAME=CONFIG [NAME=CONFIG ...]"
+    if not argv or argv[0] in ("-h", "--help"):
+        print(
+            usage + "\n\nRun several services in one process, linked in memory "
+            "(normally started by `hil run --group`).",
+            file=sys.stderr,
+        )
+        return 0 if argv else 2
+    try:
+        label, members = _load_members(classes, argv)
+    except (ValueError, ConfigError, OSError) as exc:
+        print(f"group: configuration error: {exc}", file=sys.stderr)
+        return 2
+    _die_with_parent()
+    sys.setswitchinterval(GROUP_SWITCH_INTERVAL_S)
+    logging.basicConfig(
+        level=members[0].runtime.log_level,
+        format=f"%(asctime)s {label} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    started = _start_members(label, members)
+    if started is None:
+        return 1
+    return _serve(label, *started)
 
 
 __all__ = [

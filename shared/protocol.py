@@ -696,6 +696,99 @@ def _dtype(spec: str) -> np.dtype[Any]:
     return np.dtype(spec)
 
 
+def _decode_header(
+    buf: bytes | memoryview, n: int, expect: type[Message] | None
+) -> tuple[type[Message], int, float]:
+    """The message class, ``seq`` and ``t_s`` of a payload's header (checked)."""
+    if n < HEADER_SIZE:
+        raise DecodeError(f"truncated: {n} bytes, header needs {HEADER_SIZE}")
+    magic, version, type_id, seq, t_s = HEADER.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise DecodeError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise DecodeError(f"protocol version {version}, this build speaks {PROTOCOL_VERSION}")
+    cls = MESSAGE_TYPES.get(type_id)
+    if cls is None:
+        raise DecodeError(f"unknown message type {type_id}")
+    if expect is not None and cls is not expect:
+        raise DecodeError(f"message type {cls.__name__} where {expect.__name__} was expected")
+    if not math.isfinite(t_s):
+        raise DecodeError(f"header t_s is not finite ({t_s!r})")
+    return cls, seq, t_s
+
+
+def _decode_fields(
+    buf: bytes | memoryview, n: int, cls: type[Message], kwargs: dict[str, Any]
+) -> int:
+    """Add the fixed-size body fields to ``kwargs``; returns the offset after them."""
+    body = cls._BODY
+    end = HEADER_SIZE + body.size
+    if n < end:
+        raise DecodeError(f"truncated: {n} bytes, {cls.__name__} needs at least {end}")
+    values = body.unpack_from(buf, HEADER_SIZE)
+    for (name, code), v in zip(cls.FIELDS, values, strict=True):
+        if code == "d":
+            _finite(name, v)
+        kwargs[name] = v
+    return end
+
+
+def _decode_arrays(
+    buf: bytes | memoryview, n: int, cls: type[Message], kwargs: dict[str, Any], offset: int
+) -> int:
+    """Add the arrays (shapes from the fields already in ``kwargs``) from ``offset`` on;
+    returns the offset after them."""
+    for name, dtype, shape_spec in cls.ARRAYS:
+        shape = tuple(kwargs[s] if isinstance(s, str) else s for s in shape_spec)
+        if isinstance(shape_spec[0], str) and kwargs[shape_spec[0]] > MAX_TRACK:
+            raise DecodeError(f"{shape_spec[0]}={kwargs[shape_spec[0]]} exceeds {MAX_TRACK}")
+        dt = _dtype(dtype)
+        count = math.prod(shape)  # not np.prod: that cost half of decoding a Done
+        size = count * dt.itemsize
+        if n < offset + size:
+            raise DecodeError(f"truncated: array {name} needs {size} bytes at offset {offset}")
+        arr = np.frombuffer(buf, dtype=dt, count=count, offset=offset).reshape(shape)
+        if dt.kind == "f" and not np.isfinite(arr).all():
+            raise DecodeError(f"array {name} contains non-finite values")
+        kwargs[name] = arr
+        offset += size
+    return offset
+
+
+def _decode_tail(
+    buf: bytes | memoryview, n: int, cls: type[Message], kwargs: dict[str, Any], offset: int
+) -> int:
+    """Add the variable-length tail of the messages that have one (AcqBuffer's samples,
+    DataChunk's data, OpticalFrames' payload); returns the offset after it."""
+    if cls is AcqBuffer:
+        try:
+            sdt = _SAMPLE_DTYPE[SampleType(kwargs["sample_type"])]
+        except ValueError:
+            raise DecodeError(f"unknown sample_type {kwargs['sample_type']}") from None
+        shape = (kwargs["n_channels"], kwargs["n_samples"])
+        size = shape[0] * shape[1] * sdt.itemsize
+        if n - offset != size:
+            raise DecodeError(
+                f"AcqBuffer of {shape[0]}x{shape[1]} {sdt.name} needs {size} sample bytes, "
+                f"got {n - offset}"
+            )
+        kwargs["samples"] = np.frombuffer(buf, dtype=sdt, offset=offset).reshape(shape)
+        return n
+    if cls is DataChunk:
+        if n - offset != kwargs["n_bytes"]:
+            raise DecodeError(f"DataChunk says {kwargs['n_bytes']} bytes, got {n - offset}")
+        kwargs["data"] = bytes(buf[offset:])
+        return n
+    if cls is OpticalFrames:
+        if n - offset != kwargs["payload_bytes"]:
+            raise DecodeError(
+                f"OpticalFrames says {kwargs['payload_bytes']} payload bytes, got {n - offset}"
+            )
+        kwargs["payload"] = bytes(buf[offset:])
+        return n
+    return offset
+
+
 def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
     """Parse and validate one message.
 
@@ -714,71 +807,11 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
     """
     buf = memoryview(payload).cast("B") if not isinstance(payload, bytes) else payload
     n = len(buf)
-    if n < HEADER_SIZE:
-        raise DecodeError(f"truncated: {n} bytes, header needs {HEADER_SIZE}")
-    magic, version, type_id, seq, t_s = HEADER.unpack_from(buf, 0)
-    if magic != MAGIC:
-        raise DecodeError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}")
-    if version != PROTOCOL_VERSION:
-        raise DecodeError(f"protocol version {version}, this build speaks {PROTOCOL_VERSION}")
-    cls = MESSAGE_TYPES.get(type_id)
-    if cls is None:
-        raise DecodeError(f"unknown message type {type_id}")
-    if expect is not None and cls is not expect:
-        raise DecodeError(f"message type {cls.__name__} where {expect.__name__} was expected")
-    if not math.isfinite(t_s):
-        raise DecodeError(f"header t_s is not finite ({t_s!r})")
-    body = cls._BODY
-    end = HEADER_SIZE + body.size
-    if n < end:
-        raise DecodeError(f"truncated: {n} bytes, {cls.__name__} needs at least {end}")
-    values = body.unpack_from(buf, HEADER_SIZE)
+    cls, seq, t_s = _decode_header(buf, n, expect)
     kwargs: dict[str, Any] = {"seq": seq, "t_s": t_s}
-    for (name, code), v in zip(cls.FIELDS, values, strict=True):
-        if code == "d":
-            _finite(name, v)
-        kwargs[name] = v
-    offset = end
-    for name, dtype, shape_spec in cls.ARRAYS:
-        shape = tuple(kwargs[s] if isinstance(s, str) else s for s in shape_spec)
-        if isinstance(shape_spec[0], str) and kwargs[shape_spec[0]] > MAX_TRACK:
-            raise DecodeError(f"{shape_spec[0]}={kwargs[shape_spec[0]]} exceeds {MAX_TRACK}")
-        dt = _dtype(dtype)
-        count = math.prod(shape)  # not np.prod: that cost half of decoding a Done
-        size = count * dt.itemsize
-        if n < offset + size:
-            raise DecodeError(f"truncated: array {name} needs {size} bytes at offset {offset}")
-        arr = np.frombuffer(buf, dtype=dt, count=count, offset=offset).reshape(shape)
-        if dt.kind == "f" and not np.isfinite(arr).all():
-            raise DecodeError(f"array {name} contains non-finite values")
-        kwargs[name] = arr
-        offset += size
-    if cls is AcqBuffer:
-        try:
-            sdt = _SAMPLE_DTYPE[SampleType(kwargs["sample_type"])]
-        except ValueError:
-            raise DecodeError(f"unknown sample_type {kwargs['sample_type']}") from None
-        shape = (kwargs["n_channels"], kwargs["n_samples"])
-        size = shape[0] * shape[1] * sdt.itemsize
-        if n - offset != size:
-            raise DecodeError(
-                f"AcqBuffer of {shape[0]}x{shape[1]} {sdt.name} needs {size} sample bytes, "
-                f"got {n - offset}"
-            )
-        kwargs["samples"] = np.frombuffer(buf, dtype=sdt, offset=offset).reshape(shape)
-        offset = n
-    elif cls is DataChunk:
-        if n - offset != kwargs["n_bytes"]:
-            raise DecodeError(f"DataChunk says {kwargs['n_bytes']} bytes, got {n - offset}")
-        kwargs["data"] = bytes(buf[offset:])
-        offset = n
-    elif cls is OpticalFrames:
-        if n - offset != kwargs["payload_bytes"]:
-            raise DecodeError(
-                f"OpticalFrames says {kwargs['payload_bytes']} payload bytes, got {n - offset}"
-            )
-        kwargs["payload"] = bytes(buf[offset:])
-        offset = n
+    offset = _decode_fields(buf, n, cls, kwargs)
+    offset = _decode_arrays(buf, n, cls, kwargs, offset)
+    offset = _decode_tail(buf, n, cls, kwargs, offset)
     if offset != n:
         raise DecodeError(f"{n - offset} trailing bytes after {cls.__name__}")
     msg = cls(**kwargs)

@@ -188,8 +188,200 @@ class Outputs:
         return pub.publish(msg)
 
 
+class LockstepBarrier:
+    """When a lockstep service may step tick k (see the module docstring): the tick it waits
+    for, the last done of each upstream, and how many messages of each input it has taken
+    against the put counts those dones announce. Bookkeeping only: the :class:`Runner`
+    decodes, refuses, steps and publishes; this decides, and builds the Done it publishes.
+
+    Attributes
+    ----------
+    tick : ClockTick or None
+        The latest tick accepted (the harness's, or taken from the same-tick upstreams' dones).
+    stepped : int
+        The last tick stepped, -1 before the first.
+    dones : dict of str to Done or None
+        The last done accepted from each SAME_TICK and PREV_TICK upstream.
+    taken : dict of int to int
+        Per input topic id, the messages taken (counted on arrival, whatever they hold).
+    tick_from_dones : bool
+        Tick k is taken from the same-tick upstreams' done(k) (see
+        :meth:`Service.takes_tick_from_dones`), not from the harness.
+    """
+
+    def __init__(self, service_cls: type[Service[Any]], runtime: RuntimeConfig) -> None:
+        self._same_tick = service_cls.SAME_TICK
+        self._prev_tick = service_cls.PREV_TICK
+        self._start_tick = runtime.start_tick
+        self._dt_s = runtime.dt_s
+        self.dones: dict[str, Done | None] = {
+            s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
+        }
+        self.taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
+        for name, count in runtime.taken_base:  # a restarted service rejoining (faults.md)
+            if TOPICS[name].id in self.taken:
+                self.taken[TOPICS[name].id] = count
+        self.tick: ClockTick | None = None
+        self.stepped = -1
+        # In lockstep a service with same-tick upstreams takes tick k from their done(k) (which
+        # cannot exist before the harness issued k), so it does not need the tick itself: four
+        # of the six services skip a message per tick, and the tick's fan-out no longer wakes
+        # them while ship and plant, the first to step, need the CPU (docs/performance.md).
+        self.tick_from_dones = service_cls.takes_tick_from_dones(runtime.clock)
+
+    def next_tick(self) -> int:
+        """The tick this service steps next."""
+        return max(self.stepped + 1, self._start_tick)
+
+    def take(self, topic: str) -> None:
+        """Count one message of input ``topic`` as taken."""
+        self.taken[TOPICS[topic].id] += 1
+
+    def accept_tick(self, tick: ClockTick, expected: int) -> str | None:
+        """Take the harness's ``tick`` when plausible for the tick ``expected`` next: None,
+        else the reject code (``""``: the tick already waited for, again; not counted)."""
+        code = tick_plausible(tick.tick, tick.t_s, self._dt_s, expected)
+        if code is None and self.tick is not None and tick.tick <= self.tick.tick:
+            code = ""  # the tick already waited for, again
+        if code is None:
+            self.tick = tick
+        return code
+
+    def accept_done(self, who: str, done: Done, max_tick: int) -> str | None:
+        """Take ``who``'s ``done`` unless implausible (``max_tick``: the latest tick it may be
+        for): None, else the reject code (``""``: a repeat, not counted)."""
+        code = done_code(who, done, self.dones[who], max_tick, self._dt_s)
+        if code is not None:
+            return code
+        self.dones[who] = done
+        if done.seq == PROXY_DONE_SEQ:
+            for tid, count in done.counts().items():  # what died in flight will not come
+                if tid in self.taken and self.taken[tid] < count:
+                    self.taken[tid] = count
+        if self.tick_from_dones:
+            self._tick_from_upstream()
+        return None
+
+    def _tick_from_upstream(self) -> None:
+        """Tick k (and t_k) once every same-tick upstream has announced done(k)."""
+        first: Done | None = None
+        for s in self._same_tick:
+            d = self.dones[s]
+            if d is None:
+                return
+            if first is None or d.tick < first.tick:
+                first = d
+        if first is not None and (self.tick is None or first.tick > self.tick.tick):
+            self.tick = ClockTick(seq=0, t_s=first.t_s, tick=first.tick, dt_s=self._dt_s)
+
+    def ready(self) -> bool:
+        """The tick is new, and every upstream has announced its done for it (a PREV_TICK
+        upstream: for the tick before) and all it counts has been taken."""
+        tick = self.tick
+        if tick is None or tick.tick <= self.stepped:
+            return False
+        k = tick.tick
+        for names, need in ((self._same_tick, k), (self._prev_tick, k - 1)):
+            for s in names:
+                if need < self._start_tick:  # before this process joined the run
+                    continue
+                done = self.dones[s]
+                if done is None or done.tick < need:
+                    return False
+                for tid, count in done.counts().items():
+                    if self.taken.get(tid, count) < count:
+                        return False  # its data is still on the way
+        return True
+
+    def stepped_to(self, k: int) -> None:
+        """Tick ``k`` has been stepped: record it and forget what was taken beyond the dones'
+        counts (:meth:`_clamp_taken`)."""
+        self.stepped = k
+        self._clamp_taken()
+
+    def _clamp_taken(self) -> None:
+        """After a lockstep step: no producer can have put more than its done counts (its
+        next messages need the next tick, which needs this service's done), so anything
+        taken beyond that was forged. Forgetting it keeps a flood that has stopped from
+        letting this service step ahead of its data for the rest of the run."""
+        for d in self.dones.values():
+            if d is None:
+                continue
+            for tid, count in d.counts().items():
+                if self.taken.get(tid, 0) > count:
+                    self.taken[tid] = count
+
+    @staticmethod
+    def done(k: int, t_s: float, topic_ids: list[int], put_counts: list[int]) -> Done:
+        """This service's done(k): the cumulative put count of each of its outputs."""
+        return Done(
+            seq=k,
+            t_s=t_s,
+            tick=k,
+            n_topics=len(topic_ids),
+            topic_ids=np.array(topic_ids, np.uint32),
+            put_counts=np.array(put_counts, np.uint32),
+        )
+
+
+class RealtimeClock:
+    """Realtime: the run's t = 0 (``epoch``) on this host's ``time.monotonic()``.
+
+    Given (``RuntimeConfig.epoch_monotonic``), this process's start (``start: immediately``),
+    or taken from the harness's time beacons (``start: first_tick``, :meth:`take_beacon`);
+    None until known.
+    """
+
+    def __init__(self, runtime: RuntimeConfig) -> None:
+        self.epoch: float | None = runtime.epoch_monotonic or None
+        self._from_beacons = self.epoch is None and runtime.start == "first_tick"
+        if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
+            self.epoch = time.monotonic()
+        # The epoch first established: beacons are bounded against it, not against the
+        # latest estimate, so forged beacons cannot walk t = 0 step by step.
+        self._epoch0 = self.epoch
+
+    def now(self) -> float:
+        """Time on the run's clock, s (before the epoch is known: since the monotonic zero)."""
+        return time.monotonic() - (self.epoch or 0.0)
+
+    def take_beacon(self, t_s: float) -> str | None:
+        """A time beacon saying "now is ``t_s``": None when taken, else its reject code.
+
+        The launcher's time beacons (one a second): each one that came faster than any before
+        moves t = 0 to match (a minimum-delay filter), so one beacon delayed by a stall does
+        not skew this service's clock against the others' for the whole run (the
+        acquisition's lag is only 5 ms). A beacon that would move an established epoch by
+        more than a bound is refused.
+        """
+        now = time.monotonic()
+        code = beacon_plausible(self._epoch0, now, t_s)
+        if code:
+            return code
+        est = now - t_s
+        if self.epoch is None or (self._from_beacons and est < self.epoch):
+            self.epoch = est
+        if self._epoch0 is None:
+            self._epoch0 = self.epoch
+        return None
+
+
+@dataclass
+class _Timer:
+    """Realtime, timer-driven: the period, the due time (run's clock) and number of the next
+    step."""
+
+    period_s: float
+    next_due_s: float
+    k: int = 0
+
+
 class Runner:
-    """Main loop of one service process (see the module docstring)."""
+    """Main loop of one service process (see the module docstring).
+
+    The lockstep bookkeeping is its :attr:`barrier` (:class:`LockstepBarrier`), the realtime
+    epoch its :attr:`clock` (:class:`RealtimeClock`).
+    """
 
     def __init__(
         self,
@@ -220,36 +412,17 @@ class Runner:
                 self.bus.close()
             raise
         self.stop = threading.Event()
-        self._done: dict[str, Done | None] = {
-            s: None for s in (*service_cls.SAME_TICK, *service_cls.PREV_TICK)
-        }
-        self._taken: dict[int, int] = {TOPICS[n].id: 0 for n in service_cls.INPUTS}
+        self.barrier = LockstepBarrier(service_cls, runtime)
         self._seq: dict[str, SeqWindow] = {n: SeqWindow() for n in service_cls.INPUTS}
         self._gates: dict[str, IntakeGate] = {}
-        for name, count in runtime.taken_base:  # a restarted service rejoining (faults.md)
-            if TOPICS[name].id in self._taken:
-                self._taken[TOPICS[name].id] = count
         for name, count, seq in runtime.put_base:
             if name in service_cls.OUTPUTS:
                 self.bus.publisher(TOPICS[name]).resume(count, seq)
         self._last_step_s = 0.0
-        self._tick: ClockTick | None = None
-        self._stepped = -1
         self._cpu0 = time.process_time()
         self._expect: dict[str, type[Message]] = {n: TOPICS[n].message for n in service_cls.INPUTS}
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
-        self.epoch: float | None = runtime.epoch_monotonic or None
-        self._epoch_from_beacons = self.epoch is None and runtime.start == "first_tick"
-        if runtime.clock == "realtime" and runtime.start == "immediately" and self.epoch is None:
-            self.epoch = time.monotonic()
-        # The epoch first established: beacons are bounded against it, not against the
-        # latest estimate, so forged beacons cannot walk t = 0 step by step.
-        self._epoch0 = self.epoch
-        # In lockstep a service with same-tick upstreams takes tick k from their done(k) (which
-        # cannot exist before the harness issued k), so it does not need the tick itself: four
-        # of the six services skip a message per tick, and the tick's fan-out no longer wakes
-        # them while ship and plant, the first to step, need the CPU (docs/performance.md).
-        self._tick_from_dones = service_cls.takes_tick_from_dones(runtime.clock)
+        self.clock = RealtimeClock(runtime)
         self._done_key = done_key(prefix, vehicle, service_cls.NAME)
         self._tick_key = TOPICS["tick"].key(prefix, vehicle)
         self.bus.status_extra = self._status
@@ -258,16 +431,21 @@ class Runner:
         # inside the service. Everything above is set before the first message can arrive.
         self._lock: AbstractContextManager[Any] = threading.Lock() if lock is None else lock
         subs = [(TOPICS[n].key(prefix, vehicle), n) for n in service_cls.INPUTS]
-        if not self._tick_from_dones:
+        if not self.barrier.tick_from_dones:
             subs.append((TOPICS["tick"].key(prefix, vehicle), _TICK_TAG))
         if runtime.clock == "lockstep":
-            subs += [(done_key(prefix, vehicle, s), _DONE_TAG + s) for s in self._done]
+            subs += [(done_key(prefix, vehicle, s), _DONE_TAG + s) for s in self.barrier.dones]
         for key, tag in subs:
             self.bus.subscribe_direct(key, tag, self._deliver)
 
+    @property
+    def epoch(self) -> float | None:
+        """Realtime: ``time.monotonic()`` of the run's t = 0, None while unknown."""
+        return self.clock.epoch
+
     def _status(self) -> dict[str, Any]:
         return {
-            "tick": self._stepped,
+            "tick": self.barrier.stepped,
             "clock": self.runtime.clock,
             "cpu_s": time.process_time() - self._cpu0,
             "epoch_monotonic": self.epoch,
@@ -303,10 +481,10 @@ class Runner:
     def _drop_flooded(self, tag: str) -> None:
         """A message beyond its input's intake rate: dropped undecoded and counted. A data
         message still counts as taken (its producer's done counts it), so a dropped genuine
-        one never stalls lockstep; :meth:`_clamp_taken` forgets the excess after the step."""
+        one never stalls lockstep; the barrier forgets the excess after the step."""
         with self._lock:
             if tag in TOPICS:
-                self._taken[TOPICS[tag].id] += 1
+                self.barrier.take(tag)
             self.bus.reject(tag.lstrip("\x00"), "flood")
 
     def _handle(self, tag: str, payload: bytes) -> None:
@@ -317,7 +495,7 @@ class Runner:
             self._handle_done(tag[len(_DONE_TAG) :], payload)
             return
         # Counted before any check: the producer's done counts what it put, whatever arrives.
-        self._taken[TOPICS[tag].id] += 1
+        self.barrier.take(tag)
         try:
             msg = decode(payload, self._expect[tag])
         except DecodeError as exc:
@@ -347,7 +525,7 @@ class Runner:
 
     def _next_tick(self) -> int:
         """The lockstep tick this service steps next."""
-        return max(self._stepped + 1, self.runtime.start_tick)
+        return self.barrier.next_tick()
 
     def _done_bound(self) -> int:
         """The latest tick a done may be for: the tick this service steps next (a service the
@@ -372,33 +550,20 @@ class Runner:
         except DecodeError as exc:
             self.bus.reject("tick", "malformed", str(exc))
             return
-        if self.runtime.clock == "realtime":
-            # The launcher's time beacons (one a second) say "now is t_s": each one that
-            # came faster than any before moves t = 0 to match (a minimum-delay filter),
-            # so one beacon delayed by a stall does not skew this service's clock against
-            # the others' for the whole run (the acquisition's lag is only 5 ms). A beacon
-            # that would move an established epoch by more than a bound is refused.
-            now = time.monotonic()
-            code = beacon_plausible(self._epoch0, now, tick.t_s)
+        if self.runtime.clock == "realtime":  # a time beacon (RealtimeClock.take_beacon)
+            code = self.clock.take_beacon(tick.t_s)
             if code:
                 self.bus.reject("tick", code, f"beacon t_s {tick.t_s!r}")
                 return
             self.bus.counters.received["tick"] += 1
-            est = now - tick.t_s
-            if self.epoch is None or (self._epoch_from_beacons and est < self.epoch):
-                self.epoch = est
-            if self._epoch0 is None:
-                self._epoch0 = self.epoch
             return
-        code = tick_plausible(tick.tick, tick.t_s, self.runtime.dt_s, self._next_tick())
-        if code is None and self._tick is not None and tick.tick <= self._tick.tick:
-            code = ""  # the tick already waited for, again
+        expected = self._next_tick()
+        code = self.barrier.accept_tick(tick, expected)
         if code:
-            self.bus.reject("tick", code, f"tick {tick.tick}, expected {self._next_tick()}")
+            self.bus.reject("tick", code, f"tick {tick.tick}, expected {expected}")
         if code is not None:
             return
         self.bus.counters.received["tick"] += 1
-        self._tick = tick
 
     def _handle_done(self, who: str, payload: bytes) -> None:
         try:
@@ -406,49 +571,10 @@ class Runner:
         except DecodeError as exc:
             self.bus.reject(f"done/{who}", "malformed", str(exc))
             return
-        prev = self._done[who]
-        counts = done.counts()
-        code = done_code(who, done, prev, self._done_bound(), self.runtime.dt_s)
+        code = self.barrier.accept_done(who, done, self._done_bound())
         if code:
-            self.bus.reject(f"done/{who}", code, f"done tick {done.tick}, counts {counts}")
-        if code is not None:
-            return
-        self._done[who] = done
-        if done.seq == PROXY_DONE_SEQ:
-            for tid, count in counts.items():  # what died in flight will not come
-                if tid in self._taken and self._taken[tid] < count:
-                    self._taken[tid] = count
-        if self._tick_from_dones:
-            self._tick_from_upstream()
-
-    def _tick_from_upstream(self) -> None:
-        """Tick k (and t_k) once every same-tick upstream has announced done(k)."""
-        first: Done | None = None
-        for s in self.cls.SAME_TICK:
-            d = self._done[s]
-            if d is None:
-                return
-            if first is None or d.tick < first.tick:
-                first = d
-        if first is not None and (self._tick is None or first.tick > self._tick.tick):
-            self._tick = ClockTick(seq=0, t_s=first.t_s, tick=first.tick, dt_s=self.runtime.dt_s)
-
-    def _ready(self) -> bool:
-        tick = self._tick
-        if tick is None or tick.tick <= self._stepped:
-            return False
-        k = tick.tick
-        for names, need in ((self.cls.SAME_TICK, k), (self.cls.PREV_TICK, k - 1)):
-            for s in names:
-                if need < self.runtime.start_tick:  # before this process joined the run
-                    continue
-                done = self._done[s]
-                if done is None or done.tick < need:
-                    return False
-                for tid, count in done.counts().items():
-                    if self._taken.get(tid, count) < count:
-                        return False  # its data is still on the way
-        return True
+            detail = f"done tick {done.tick}, counts {done.counts()}"
+            self.bus.reject(f"done/{who}", code, detail)
 
     def _step(self, t_s: float, k: int) -> None:
         self.bus.now_s = self._last_step_s = t_s  # the fault layer's send time
@@ -461,39 +587,20 @@ class Runner:
             )
 
     def _lockstep_advance(self) -> None:
-        while self._ready():
-            assert self._tick is not None
-            k, t_s = self._tick.tick, self._tick.t_s
+        barrier = self.barrier
+        while barrier.ready():
+            assert barrier.tick is not None
+            k, t_s = barrier.tick.tick, barrier.tick.t_s
             self._step(t_s, k)
-            self._stepped = k
-            self._clamp_taken()
+            barrier.stepped_to(k)
             if self.bus.flush is not None:
                 self.bus.flush(t_s)
-            ids, counts = self.out.put_counts()
-            done = Done(
-                seq=k,
-                t_s=t_s,
-                tick=k,
-                n_topics=len(ids),
-                topic_ids=np.array(ids, np.uint32),
-                put_counts=np.array(counts, np.uint32),
-            )
+            done = barrier.done(k, t_s, *self.out.put_counts())
             self.bus.put_key(self._done_key, done.encode())
 
-    def _clamp_taken(self) -> None:
-        """After a lockstep step: no producer can have put more than its done counts (its
-        next messages need the next tick, which needs this service's done), so anything
-        taken beyond that was forged. Forgetting it keeps a flood that has stopped from
-        letting this service step ahead of its data for the rest of the run."""
-        for d in self._done.values():
-            if d is None:
-                continue
-            for tid, count in d.counts().items():
-                if self._taken.get(tid, 0) > count:
-                    self._taken[tid] = count
-
+    # -- realtime -----------------------------------------------------------------------------
     def _now(self) -> float:
-        return time.monotonic() - (self.epoch or 0.0)
+        return self.clock.now()
 
     def _realtime_housekeeping(self) -> float:
         """Realtime: the idle step of a trigger-driven service, and the fault layer's due
@@ -512,46 +619,41 @@ class Runner:
                 wait = min(wait, max(due - now, 0.0))
         return wait
 
-    # -- loop ---------------------------------------------------------------------------------
-    def run(self) -> None:
-        """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller).
+    def _fire_timer(self, timer: _Timer) -> float:
+        """Realtime, timer-driven: step when due (one that fell behind is counted as a
+        deadline miss, and the timer starts over from now instead of bursting). Returns how
+        long until the next step is due."""
+        now = self._now()
+        if now >= timer.next_due_s:
+            self._step(max(now, 0.0), timer.k)
+            if self.bus.flush is not None:
+                self.bus.flush(now)
+            timer.k += 1
+            timer.next_due_s = max(timer.next_due_s + timer.period_s, 0.0)
+            if timer.next_due_s < now - timer.period_s:  # fell behind: count it, do not burst
+                self.bus.counters.deadline_misses += 1
+                timer.next_due_s = now + timer.period_s
+        return max(timer.next_due_s - self._now(), 0.0)
 
-        Messages are handled as they arrive on Zenoh's thread (:meth:`_deliver`); this thread
-        runs the realtime timer, the idle step and the fault layer's due messages."""
-        self._cpu0 = time.process_time()
-        self.bus.announce()
-        log.info("%s up (%s clock)", self.cls.NAME, self.runtime.clock)
-        lockstep = self.runtime.clock == "lockstep"
-        timer = not lockstep and self.cls.REALTIME_TRIGGER is None
-        period = self.cls.REALTIME_PERIOD_S
-        next_due = self.service.realtime_phase_s()
-        k_rt = 0
-        wait = self.stop.wait
+    def _run_realtime(self) -> None:
+        """The realtime main loop, until :attr:`stop`: the timer of a service without a
+        trigger, the idle step and the fault layer's due messages once the epoch is known."""
+        timer = None
+        if self.cls.REALTIME_TRIGGER is None:
+            timer = _Timer(self.cls.REALTIME_PERIOD_S, self.service.realtime_phase_s())
         t_wait0 = time.monotonic()
         next_wait_log = t_wait0
-        if not lockstep and self.runtime.start == "immediately":
+        if self.runtime.start == "immediately":
             log.warning(
                 "%s: bench mode (start: immediately): t = 0 is this process's own start, "
                 "not the run's epoch; other services will disagree", self.cls.NAME,
             )
         while not self.stop.is_set():
-            timeout = 0.2
-            if not lockstep and self.epoch is not None:
+            if self.epoch is not None:
                 with self._lock:
-                    if timer:
-                        now = self._now()
-                        if now >= next_due:
-                            self._step(max(now, 0.0), k_rt)
-                            if self.bus.flush is not None:
-                                self.bus.flush(now)
-                            k_rt += 1
-                            next_due = max(next_due + period, 0.0)
-                            if next_due < now - period:  # fell behind: count it, do not burst
-                                self.bus.counters.deadline_misses += 1
-                                next_due = now + period
-                        timeout = min(timeout, max(next_due - self._now(), 0.0))
+                    timeout = 0.2 if timer is None else min(0.2, self._fire_timer(timer))
                     timeout = min(timeout, self._realtime_housekeeping())
-            elif not lockstep:
+            else:
                 timeout = 0.005  # waiting for the clock master's first beacon (Zenoh's thread)
                 t_wait = time.monotonic()
                 if t_wait >= next_wait_log:
@@ -562,7 +664,23 @@ class Runner:
                     )
                     next_wait_log = t_wait + 10.0
             if timeout > 0:
-                wait(timeout)
+                self.stop.wait(timeout)
+
+    # -- loop ---------------------------------------------------------------------------------
+    def run(self) -> None:
+        """Serve until :attr:`stop` is set (by SIGTERM/SIGINT or a caller).
+
+        Messages are handled as they arrive on Zenoh's thread (:meth:`_deliver`), lockstep
+        steps too; in realtime this thread runs the timer, the idle step and the fault
+        layer's due messages (:meth:`_run_realtime`)."""
+        self._cpu0 = time.process_time()
+        self.bus.announce()
+        log.info("%s up (%s clock)", self.cls.NAME, self.runtime.clock)
+        if self.runtime.clock != "lockstep":
+            self._run_realtime()
+            return
+        while not self.stop.is_set():
+            self.stop.wait(0.2)
 
     def close(self) -> None:
         self.bus.close()
@@ -643,6 +761,68 @@ def _die_with_parent() -> None:
         sys.exit(1)
 
 
+def _load_service_config(
+    service_cls: type[Service[Any]], args: argparse.Namespace
+) -> tuple[BusConfig, RuntimeConfig, Any, Any]:
+    """The bus, runtime, service and faults sections of a service process: the config file
+    (``--config``), overridden by the options (and their environment variables).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the dotted key and the reason.
+    """
+    data: dict[str, Any] = {}
+    where = "<defaults>"
+    if args.config:
+        where = args.config
+        data = dict(load_yaml(args.config))
+    unknown = set(data) - {"service", "bus", "runtime", "faults"}
+    if unknown:
+        raise ConfigError(where, ", ".join(sorted(unknown)), "unknown section")
+    bus_data = dict(data.get("bus") or {})
+    if args.connect:
+        bus_data["connect"] = args.connect
+    if args.listen:
+        bus_data["listen"] = args.listen
+    if args.mode:
+        bus_data["mode"] = args.mode
+    if args.prefix:
+        bus_data["prefix"] = args.prefix
+    if args.vehicle:
+        bus_data["vehicle"] = args.vehicle
+    if args.keys:
+        bus_data["security"] = keys_security(args.keys, service_cls.NAME)
+    rt_data = dict(data.get("runtime") or {})
+    if args.clock:
+        rt_data["clock"] = args.clock
+    if args.seed is not None:
+        rt_data["seed"] = args.seed
+    if args.start:
+        rt_data["start"] = args.start
+    bus_cfg = from_mapping(BusConfig, bus_data, where, "bus")
+    runtime = from_mapping(RuntimeConfig, rt_data, where, "runtime")
+    cfg: Any = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
+    return bus_cfg, runtime, cfg, data.get("faults")
+
+
+def _prepare_process(name: str, log_level: str) -> None:
+    """Process-wide set-up of a service before its session opens: die with the launcher, a
+    short GIL switch interval, logging, and the stop signals blocked."""
+    _die_with_parent()
+    # Zenoh's receive thread needs the GIL to hand us a sample; with the default 5 ms switch
+    # interval a busy main thread delays every delivery by up to that much (ZENOH_NOTES.md).
+    sys.setswitchinterval(0.0005)
+    logging.basicConfig(
+        level=log_level,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    # Block the stop signals before Zenoh starts its threads, then wait for them with a
+    # polling loop: a bare Event().wait() in a handler sometimes never returned (ZENOH_NOTES).
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+
+
 def service_main(
     service_cls: type[Service[Any]],
     argv: Sequence[str] | None = None,
@@ -651,53 +831,11 @@ def service_main(
     """Entry point of ``python -m services.<name>``: load config, run until SIGTERM/SIGINT."""
     args = _parse_args(service_cls.NAME, argv)
     try:
-        data: dict[str, Any] = {}
-        where = "<defaults>"
-        if args.config:
-            where = args.config
-            data = dict(load_yaml(args.config))
-        unknown = set(data) - {"service", "bus", "runtime", "faults"}
-        if unknown:
-            raise ConfigError(where, ", ".join(sorted(unknown)), "unknown section")
-        bus_data = dict(data.get("bus") or {})
-        if args.connect:
-            bus_data["connect"] = args.connect
-        if args.listen:
-            bus_data["listen"] = args.listen
-        if args.mode:
-            bus_data["mode"] = args.mode
-        if args.prefix:
-            bus_data["prefix"] = args.prefix
-        if args.vehicle:
-            bus_data["vehicle"] = args.vehicle
-        if args.keys:
-            bus_data["security"] = keys_security(args.keys, service_cls.NAME)
-        rt_data = dict(data.get("runtime") or {})
-        if args.clock:
-            rt_data["clock"] = args.clock
-        if args.seed is not None:
-            rt_data["seed"] = args.seed
-        if args.start:
-            rt_data["start"] = args.start
-        bus_cfg = from_mapping(BusConfig, bus_data, where, "bus")
-        runtime = from_mapping(RuntimeConfig, rt_data, where, "runtime")
-        cfg: Any = from_mapping(service_cls.CONFIG, data.get("service") or {}, where, "service")
-        faults = data.get("faults")
+        bus_cfg, runtime, cfg, faults = _load_service_config(service_cls, args)
     except ConfigError as exc:
         print(f"{service_cls.NAME}: configuration error: {exc}", file=sys.stderr)
         return 2
-    _die_with_parent()
-    # Zenoh's receive thread needs the GIL to hand us a sample; with the default 5 ms switch
-    # interval a busy main thread delays every delivery by up to that much (ZENOH_NOTES.md).
-    sys.setswitchinterval(0.0005)
-    logging.basicConfig(
-        level=runtime.log_level,
-        format=f"%(asctime)s {service_cls.NAME} %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-    # Block the stop signals before Zenoh starts its threads, then wait for them with a
-    # polling loop: a bare Event().wait() in a handler sometimes never returned (ZENOH_NOTES).
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    _prepare_process(service_cls.NAME, runtime.log_level)
 
     def setup(bus: Bus) -> None:
         if faults:

@@ -112,7 +112,7 @@ class ShadowRunner(Runner):
         if self.runtime.clock != "lockstep" or tag not in self._held:
             super()._handle(tag, payload)  # ticks, dones; everything in realtime
             return
-        self._taken[TOPICS[tag].id] += 1
+        self.barrier.take(tag)
         try:
             msg = decode(payload, self._expect[tag])
         except DecodeError as exc:
@@ -124,9 +124,10 @@ class ShadowRunner(Runner):
     def _next_tick(self) -> int:
         """The tick the run issues next: a twin lags the run, so ticks are taken as k+1 of
         the latest tick it accepted from the harness, not of the one it steps next."""
-        if self._tick is None:
+        tick = self.barrier.tick
+        if tick is None:
             return super()._next_tick()
-        return max(super()._next_tick(), self._tick.tick + 1)
+        return max(super()._next_tick(), tick.tick + 1)
 
     def _done_bound(self) -> int:
         """No bound ahead: nobody waits for a twin, so the run's dones may arrive any number
@@ -137,20 +138,21 @@ class ShadowRunner(Runner):
     def _lockstep_advance(self) -> None:
         """Step every tick in turn: the Runner keeps only the latest tick (a service the
         barrier waits for cannot fall behind), a twin that has must not skip any."""
-        latest = self._tick
+        barrier = self.barrier
+        latest = barrier.tick
         if latest is None:
             return
         dt = self.runtime.dt_s
-        while self._stepped < latest.tick:
-            k = self._stepped + 1
-            self._tick = (
+        while barrier.stepped < latest.tick:
+            k = barrier.stepped + 1
+            barrier.tick = (
                 latest if k == latest.tick else ClockTick(seq=0, t_s=k * dt, tick=k, dt_s=dt)
             )
-            before = self._stepped
+            before = barrier.stepped
             super()._lockstep_advance()
-            if self._stepped == before:  # not ready for k yet
+            if barrier.stepped == before:  # not ready for k yet
                 break
-        self._tick = latest
+        barrier.tick = latest
 
     def _step(self, t_s: float, k: int) -> None:
         for name, q in self._held.items():

@@ -261,6 +261,175 @@ def _check_track(track: NDArray[np.float64], n_cols: int, name: str) -> NDArray[
     return arr
 
 
+def _interpolated_tracks(
+    t: NDArray[np.float64], ship: NDArray[np.float64], auv: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], ...]:
+    """Ship and AUV positions and the AUV's heading at each sample time.
+
+    Both tracks are interpolated linearly per sample (heading unwrapped first) and held flat
+    beyond their ends.
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Sample times, s.
+    ship : ndarray, shape (n, 3)
+        Rows ``[t_s, x_m, y_m]`` of the beacon (ship).
+    auv : ndarray, shape (m, 4)
+        Rows ``[t_s, x_m, y_m, psi_rad]`` of the AUV body origin.
+
+    Returns
+    -------
+    xs, ys, xa, ya, psi : ndarray, shape (N,) each
+        Ship x, y (m), AUV x, y (m) and heading (rad).
+    """
+    # np.interp interpolates linearly and holds the end values flat outside the track.
+    xs = np.interp(t, ship[:, 0], ship[:, 1])
+    ys = np.interp(t, ship[:, 0], ship[:, 2])
+    xa = np.interp(t, auv[:, 0], auv[:, 1])
+    ya = np.interp(t, auv[:, 0], auv[:, 2])
+    psi = np.interp(t, auv[:, 0], np.unwrap(auv[:, 3]))
+    return xs, ys, xa, ya, psi
+
+
+def _hydrophone_ranges(
+    tracks: tuple[NDArray[np.float64], ...], depth_m: float, hyd: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Distance from each hydrophone to the beacon at each sample time (eq 13).
+
+    Parameters
+    ----------
+    tracks : tuple of ndarray, shape (N,) each
+        ``(xs, ys, xa, ya, psi)`` of :func:`_interpolated_tracks`.
+    depth_m : float
+        Depth of the AUV body origin, m (z down); the beacon is at the surface.
+    hyd : ndarray, shape (H, 3)
+        Body-frame hydrophone positions, m.
+
+    Returns
+    -------
+    ndarray, shape (H, N)
+        Distances, m.
+    """
+    xs, ys, xa, ya, psi = tracks
+    c, s = np.cos(psi), np.sin(psi)
+    bx, by, bz = hyd[:, 0:1], hyd[:, 1:2], hyd[:, 2:3]  # (H, 1)
+    # eq (13): world = R(psi) body; the vector hydrophone -> beacon, (H, N)
+    dx = xs - (xa + c * bx - s * by)
+    dy = ys - (ya + s * bx + c * by)
+    dz = 0.0 - (depth_m + bz)
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _received_tone(
+    t: NDArray[np.float64],
+    d: NDArray[np.float64],
+    beacon: BeaconParams,
+    cfg: AcousticChannelConfig,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The noise-free tone at each hydrophone (eqs 1-3): attenuated, delayed, phase-offset.
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Sample times, s.
+    d : ndarray, shape (H, N)
+        Hydrophone-beacon distances, m.
+    beacon : BeaconParams
+        Beacon tone (eq 1).
+    cfg : AcousticChannelConfig
+        Sound speed, spreading factor and phase uncertainty.
+    rng : numpy.random.Generator
+        Source of the per-sensor phase offsets phi_wi (H standard normals drawn).
+
+    Returns
+    -------
+    amp : ndarray, shape (H, N)
+        Received amplitude, units of ``beacon.amplitude``.
+    x : ndarray, shape (H, N)
+        Received signal, same units.
+    """
+    amp = np.asarray(
+        received_amplitude(beacon.amplitude, d, beacon.freq_hz, cfg.spreading_kappa)
+    )  # eq (3)
+    phase_w = rng.standard_normal(size=(d.shape[0],)) * cfg.phase_uncertainty_std_rad  # phi_wi
+    arg = 2.0 * np.pi * beacon.freq_hz * (t - d / cfg.sound_speed_mps)
+    x = amp * np.sin(arg + beacon.phase0_rad + phase_w[:, None])  # eqs (1)-(2)
+    return amp, x
+
+
+def _with_noise(
+    x: NDArray[np.float64],
+    amp: NDArray[np.float64],
+    cfg: AcousticChannelConfig,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """``x`` plus the white Gaussian noise ``w_i`` of eq (2) at the configured SNR.
+
+    Parameters
+    ----------
+    x : ndarray, shape (H, N)
+        Noise-free signal (not modified).
+    amp : ndarray, shape (H, N)
+        Received amplitude; its mean over the buffer sets each hydrophone's noise level.
+    cfg : AcousticChannelConfig
+        ``snr_db`` and ``add_noise``.
+    rng : numpy.random.Generator
+        Source of the noise (H x N standard normals drawn, also when ``add_noise`` is off).
+
+    Returns
+    -------
+    ndarray, shape (H, N)
+        The noisy signal (``x`` itself when ``add_noise`` is off).
+    """
+    noise = rng.standard_normal(x.shape)
+    if cfg.add_noise:
+        snr_lin = 10.0 ** (cfg.snr_db / 10.0)
+        a_ref = amp.mean(axis=1, keepdims=True)  # amplitude at each hydrophone's mean range
+        sigma = a_ref / np.sqrt(2.0 * snr_lin)  # SNR = (A^2 / 2) / sigma^2
+        x = x + sigma * noise
+    return x
+
+
+def _digitised(
+    x: NDArray[np.float64], cfg: AcousticChannelConfig
+) -> tuple[NDArray[np.float32] | NDArray[np.int16], float, bool]:
+    """The DAQ's output: int16 ADC counts (saturating) or float32 samples.
+
+    Parameters
+    ----------
+    x : ndarray, shape (H, N)
+        Input signal, input units.
+    cfg : AcousticChannelConfig
+        ``quantize``, ``adc_bits`` and ``adc_full_scale``.
+
+    Returns
+    -------
+    samples : ndarray, shape (H, N)
+        int16 counts or float32 input units, read-only.
+    gain : float
+        Counts per input unit (1.0 for float).
+    clipped : bool
+        Whether any count was saturated.
+    """
+    if cfg.quantize:
+        gain = cfg.gain_counts_per_unit
+        top = float(2 ** (cfg.adc_bits - 1) - 1)
+        bottom = -top - 1.0
+        counts = np.rint(x * gain)
+        clipped = bool(np.any(counts > top) or np.any(counts < bottom))
+        samples: NDArray[np.float32] | NDArray[np.int16] = np.clip(counts, bottom, top).astype(
+            np.int16
+        )
+    else:
+        gain = 1.0
+        clipped = False
+        samples = x.astype(np.float32)
+    samples.setflags(write=False)
+    return samples, float(gain), clipped
+
+
 def synthesize_buffer(
     t0_s: float,
     ship_track: NDArray[np.float64],
@@ -313,55 +482,13 @@ def synthesize_buffer(
     ship = _check_track(ship_track, 3, "ship_track")
     auv = _check_track(auv_track, 4, "auv_track")
 
-    n = cfg.n_samples
-    t = t0_s + np.arange(n, dtype=np.float64) / cfg.fs_hz  # (N,)
-
-    # np.interp interpolates linearly and holds the end values flat outside the track.
-    xs = np.interp(t, ship[:, 0], ship[:, 1])
-    ys = np.interp(t, ship[:, 0], ship[:, 2])
-    xa = np.interp(t, auv[:, 0], auv[:, 1])
-    ya = np.interp(t, auv[:, 0], auv[:, 2])
-    psi = np.interp(t, auv[:, 0], np.unwrap(auv[:, 3]))
-
+    t = t0_s + np.arange(cfg.n_samples, dtype=np.float64) / cfg.fs_hz  # (N,)
     hyd = np.asarray(cfg.hydrophones_m, dtype=np.float64)  # (H, 3) body frame
-    c, s = np.cos(psi), np.sin(psi)
-    bx, by, bz = hyd[:, 0:1], hyd[:, 1:2], hyd[:, 2:3]  # (H, 1)
-    # eq (13): world = R(psi) body; the vector hydrophone -> beacon, (H, N)
-    dx = xs - (xa + c * bx - s * by)
-    dy = ys - (ya + s * bx + c * by)
-    dz = 0.0 - (depth_m + bz)
-    d = np.sqrt(dx * dx + dy * dy + dz * dz)
-
-    amp = np.asarray(
-        received_amplitude(beacon.amplitude, d, beacon.freq_hz, cfg.spreading_kappa)
-    )  # eq (3)
-    phase_w = rng.standard_normal(size=(hyd.shape[0],)) * cfg.phase_uncertainty_std_rad  # phi_wi
-    arg = 2.0 * np.pi * beacon.freq_hz * (t - d / cfg.sound_speed_mps)
-    x = amp * np.sin(arg + beacon.phase0_rad + phase_w[:, None])  # eqs (1)-(2)
-
-    noise = rng.standard_normal(x.shape)
-    if cfg.add_noise:
-        snr_lin = 10.0 ** (cfg.snr_db / 10.0)
-        a_ref = amp.mean(axis=1, keepdims=True)  # amplitude at each hydrophone's mean range
-        sigma = a_ref / np.sqrt(2.0 * snr_lin)  # SNR = (A^2 / 2) / sigma^2
-        x = x + sigma * noise
-
-    if cfg.quantize:
-        gain = cfg.gain_counts_per_unit
-        top = float(2 ** (cfg.adc_bits - 1) - 1)
-        bottom = -top - 1.0
-        counts = np.rint(x * gain)
-        clipped = bool(np.any(counts > top) or np.any(counts < bottom))
-        samples: NDArray[np.float32] | NDArray[np.int16] = np.clip(counts, bottom, top).astype(
-            np.int16
-        )
-    else:
-        gain = 1.0
-        clipped = False
-        samples = x.astype(np.float32)
-    samples.setflags(write=False)
+    d = _hydrophone_ranges(_interpolated_tracks(t, ship, auv), depth_m, hyd)  # (H, N)
+    amp, x = _received_tone(t, d, beacon, cfg, rng)  # eqs (1)-(3)
+    samples, gain, clipped = _digitised(_with_noise(x, amp, cfg, rng), cfg)  # eq (2)
     return AcquiredBuffer(
-        samples=samples, gain=float(gain), clipped=clipped, t0_s=float(t0_s), fs_hz=cfg.fs_hz
+        samples=samples, gain=gain, clipped=clipped, t0_s=float(t0_s), fs_hz=cfg.fs_hz
     )
 
 

@@ -61,6 +61,7 @@ when its value happens to be zero (e.g. the ``sin psi`` terms at ``psi = 0`` or 
 terms at rest), so an update never changes the pattern. Inputs are normalised internally
 (``u = tau / u_max``) so that the QP variables are all O(1), which is what OSQP's tolerances
 and its Ruiz scaling expect.
+The pattern, its data arrays and index maps are :class:`services.controller.qp.SparseQP`.
 
 Move blocking: ``u_{Nc-1}`` is held from step ``Nc - 1`` to ``Np - 1`` (its input weight counts
 ``Np - Nc + 1`` times). Constraints: ``s_0 = s(t)``, the ``Np`` dynamics equalities,
@@ -88,21 +89,21 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import osqp
 import scipy.linalg
-import scipy.sparse as sp
 
 from services.controller.pd import PDGains, pd_control
+from services.controller.qp import NU, NX, SparseQP
 from shared.config import require
 from shared.geometry import FloatArray
 from shared.vehicle import VehicleParams
 
-_NX = 6
-_NU = 3
+_EYE = np.eye(NX)
+_EYE.setflags(write=False)
 
 _OK_STATUSES = (osqp.SolverStatus.OSQP_SOLVED.value,)
 _INACCURATE_STATUS = osqp.SolverStatus.OSQP_SOLVED_INACCURATE.value
@@ -343,39 +344,135 @@ class LinearModel:
     c_d: FloatArray
 
 
-def _block_patterns(discretisation: str) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-    """Structural non-zeros of the ``A_d`` (6x6) and ``B_d`` (6x3) blocks.
+def _continuous(
+    params: VehicleParams,
+    eta_err: FloatArray,
+    nu: FloatArray,
+    psi_rad: float,
+    rel_vel_world: FloatArray | None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Jacobian ``J`` (6, 6; 1/s), input matrix ``B`` (6, 3; per N, N m) and affine term
+    ``c`` (6,) of the error model: ``s_dot ~= J s + B tau + c`` around ``(s0, tau = 0)`` with
+    ``s0 = [eta_err, nu]``, exact at the operating point (see the module docstring).
 
-    Euler keeps the structure of ``I + Ts J``: the kinematic rows depend on ``e_psi`` (the
-    ``dR/dpsi nu`` term) and on ``u, v`` (or ``r``), the dynamic rows on ``nu`` only, and the
-    input enters the ``nu`` rows through the diagonal ``M^-1``. Entries such as ``sin psi``
-    or ``m22 v / m11`` are in the pattern even where their value is 0. ZOH's ``expm`` fills the
-    blocks, so they are dense.
+    Parameters
+    ----------
+    params : VehicleParams
+        Nominal vehicle parameters.
+    eta_err, nu, psi_rad, rel_vel_world
+        As :meth:`AdaptiveMPC.linearise` (arrays of shape (3,), already checked).
     """
-    if discretisation == "zoh":
-        return np.ones((_NX, _NX), dtype=bool), np.ones((_NX, _NU), dtype=bool)
-    a_mask = np.eye(_NX, dtype=bool)
-    a_mask[0:2, 2:5] = True
-    a_mask[2, 5] = True
-    a_mask[3:6, 3:6] = True
-    b_mask = np.zeros((_NX, _NU), dtype=bool)
-    b_mask[3, 0] = b_mask[4, 1] = b_mask[5, 2] = True
-    return a_mask, b_mask
+    p = params
+    u, v, r = float(nu[0]), float(nu[1]), float(nu[2])
+    cps = math.cos(psi_rad)
+    sps = math.sin(psi_rad)
+    if rel_vel_world is None:
+        wx = wy = wr = 0.0
+    else:
+        # w = d/dt eta_ship = d/dt eta_err + R(psi) nu (eq 12)
+        wx = float(rel_vel_world[0]) + cps * u - sps * v
+        wy = float(rel_vel_world[1]) + sps * u + cps * v
+        wr = float(rel_vel_world[2]) + r
+    m11, m22, m33 = p.m11_kg, p.m22_kg, p.m33_kgm2
+    jac = np.zeros((NX, NX))
+    # kinematics, eqs (12)-(13): d/dt e_xy = w_xy - R(psi) [u, v], psi = psi_ref - e_psi
+    jac[0, 2] = -sps * u - cps * v
+    jac[0, 3] = -cps
+    jac[0, 4] = sps
+    jac[1, 2] = cps * u - sps * v
+    jac[1, 3] = -sps
+    jac[1, 4] = -cps
+    jac[2, 5] = -1.0
+    # dynamics, eq (11): C(nu) nu = [-m22 v r, m11 u r, (m22 - m11) u v],
+    # D(nu) nu = [(d11 + d11q |u|) u, ...]; d(|u| u)/du = 2 |u|.
+    jac[3, 3] = -(p.d11_lin + 2.0 * p.d11_quad * abs(u)) / m11
+    jac[3, 4] = m22 * r / m11
+    jac[3, 5] = m22 * v / m11
+    jac[4, 3] = -m11 * r / m22
+    jac[4, 4] = -(p.d22_lin + 2.0 * p.d22_quad * abs(v)) / m22
+    jac[4, 5] = -m11 * u / m22
+    jac[5, 3] = -(m22 - m11) * v / m33
+    jac[5, 4] = -(m22 - m11) * u / m33
+    jac[5, 5] = -(p.d33_lin + 2.0 * p.d33_quad * abs(r)) / m33
+    bmat = np.zeros((NX, NU))
+    bmat[3, 0] = 1.0 / m11
+    bmat[4, 1] = 1.0 / m22
+    bmat[5, 2] = 1.0 / m33
+    f0 = np.array(
+        [
+            wx - (cps * u - sps * v),
+            wy - (sps * u + cps * v),
+            wr - r,
+            (m22 * v * r - (p.d11_lin + p.d11_quad * abs(u)) * u) / m11,
+            (-m11 * u * r - (p.d22_lin + p.d22_quad * abs(v)) * v) / m22,
+            (-(m22 - m11) * u * v - (p.d33_lin + p.d33_quad * abs(r)) * r) / m33,
+        ]
+    )
+    s0 = np.concatenate([eta_err, nu])
+    c = f0 - jac @ s0
+    return jac, bmat, c
 
 
-def _csc_with_map(
-    rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64], shape: tuple[int, int]
-) -> tuple[sp.csc_matrix, npt.NDArray[np.int64]]:
-    """CSC pattern of the given (unique) entries and, per entry, its index in ``data``."""
-    n = rows.size
-    marker = np.arange(1, n + 1, dtype=np.float64)
-    mat = sp.coo_matrix((marker, (rows, cols)), shape=shape).tocsc()
-    mat.sort_indices()
-    if mat.nnz != n:
-        raise RuntimeError("duplicate entries in the QP pattern")
-    pos = np.empty(n, dtype=np.int64)
-    pos[mat.data.astype(np.int64) - 1] = np.arange(n, dtype=np.int64)
-    return mat, pos
+def _discretise(
+    jac: FloatArray, bmat: FloatArray, c: FloatArray, ts_s: float, discretisation: str
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Discrete ``(A_d, B_d, c_d)`` of the continuous model over ``ts_s`` (s), Euler or ZOH.
+
+    Shapes (6, 6), (6, 3), (6,), as ``jac``, ``bmat``, ``c``.
+    """
+    if discretisation == "euler":
+        # eq (17)'s constraint: zeta+ = zeta + (A zeta + B u) Ts
+        return _EYE + ts_s * jac, ts_s * bmat, ts_s * c
+    aug = np.zeros((NX + NU + 1, NX + NU + 1))
+    aug[:NX, :NX] = jac
+    aug[:NX, NX : NX + NU] = bmat
+    aug[:NX, -1] = c
+    e = scipy.linalg.expm(aug * ts_s)
+    return e[:NX, :NX], e[:NX, NX : NX + NU], e[:NX, -1]
+
+
+def _solver_info(info: Any) -> SolverInfo:
+    """The monitoring part of an OSQP ``info``."""
+    return SolverInfo(
+        status=str(info.status),
+        status_val=int(info.status_val),
+        iterations=int(info.iter),
+        solve_time_s=float(info.solve_time),
+        run_time_s=float(info.run_time),
+        update_time_s=float(info.update_time),
+        obj_val=float(info.obj_val),
+        prim_res=float(info.prim_res),
+        dual_res=float(info.dual_res),
+    )
+
+
+def _safe_command(
+    eta_err: FloatArray,
+    nu: FloatArray,
+    psi_rad: float,
+    rel_vel_world: FloatArray | None,
+    gains: PDGains,
+) -> FloatArray:
+    """The PD command of eq (14) on sanitised inputs (non-finite entries read as zero): the
+    safe command after a failed step, before the rate clip. Arguments as
+    :meth:`AdaptiveMPC.step` (arrays of shape (3,)); returns ``tau``, shape (3,), N, N, N m."""
+    e = np.where(np.isfinite(eta_err), eta_err, 0.0)
+    n = np.where(np.isfinite(nu), nu, 0.0)
+    if math.isfinite(psi_rad):
+        c, s = math.cos(psi_rad), math.sin(psi_rad)
+        # body frame: e_b = R_2d(psi)^T e_world
+        e_b = np.array([c * e[0] + s * e[1], -s * e[0] + c * e[1], e[2]])
+    else:
+        # without a heading the world error cannot be rotated: damp only
+        e_b = np.array([0.0, 0.0, e[2]])
+        c, s = 1.0, 0.0
+    nu_err = -n
+    if rel_vel_world is not None and bool(np.all(np.isfinite(rel_vel_world))):
+        # rel_vel_world = v_ship - R(psi) nu, so R^T rel_vel_world = nu_ship_b - nu
+        rv = rel_vel_world
+        nu_err = np.array([c * rv[0] + s * rv[1], -s * rv[0] + c * rv[1], rv[2]])
+    tau = pd_control(e_b, nu_err, gains)
+    return np.where(np.isfinite(tau), tau, 0.0)
 
 
 class AdaptiveMPC:
@@ -408,153 +505,35 @@ class AdaptiveMPC:
         self.last_info: SolverInfo | None = None
         self._pd_gains = PDGains()
 
-        n_p, n_c = cfg.horizon_np, cfg.horizon_nc
-        self._np = n_p
-        self._nc = n_c
         self._umax = np.asarray(cfg.u_max, dtype=np.float64)
         self._dumax = np.asarray(cfg.du_max, dtype=np.float64)
         self._du_n = self._dumax / self._umax
-        self._q = np.diag(np.asarray(cfg.q_diag, dtype=np.float64))
-        qf = cfg.q_diag if cfg.qf_diag is None else cfg.qf_diag
-        self._qf = np.diag(np.asarray(qf, dtype=np.float64))
-
-        nxs = _NX * (n_p + 1)
-        self._nxs = nxs
-        n_var = nxs + _NU * n_c
-        self._n_var = n_var
-
-        def xcol(k: int) -> int:
-            return _NX * k
-
-        def ucol(j: int) -> int:
-            return nxs + _NU * j
-
-        # ---- constraint matrix pattern (rows, cols), with "kind" masks for the value fill.
-        a_rows: list[npt.NDArray[np.int64]] = []
-        a_cols: list[npt.NDArray[np.int64]] = []
-        a_vals: list[npt.NDArray[np.float64]] = []
-        eye6 = np.arange(_NX, dtype=np.int64)
-        eye3 = np.arange(_NU, dtype=np.int64)
-        a_mask, b_mask = _block_patterns(cfg.discretisation)
-        bi, bj = np.nonzero(a_mask)  # row-major, the order of a_d[a_mask]
-        ci, cj = np.nonzero(b_mask)
-        self._a_flat = np.flatnonzero(a_mask)
-        self._b_flat = np.flatnonzero(b_mask)
-        a_blk_entries: list[npt.NDArray[np.int64]] = []
-        b_blk_entries: list[npt.NDArray[np.int64]] = []
-        count = 0
-
-        def add(r: npt.NDArray[np.int64], c: npt.NDArray[np.int64], v: float) -> int:
-            nonlocal count
-            a_rows.append(r.ravel().astype(np.int64))
-            a_cols.append(c.ravel().astype(np.int64))
-            a_vals.append(np.full(r.size, v))
-            start = count
-            count += r.size
-            return start
-
-        # s_0 = s(t)
-        add(eye6, eye6, 1.0)
-        for k in range(n_p):
-            row0 = _NX * (k + 1)
-            add(row0 + eye6, xcol(k + 1) + eye6, 1.0)
-            start = add(row0 + bi, xcol(k) + bj, 0.0)  # -A_d
-            a_blk_entries.append(np.arange(start, start + bi.size))
-            j = min(k, n_c - 1)
-            start = add(row0 + ci, ucol(j) + cj, 0.0)  # -B_d
-            b_blk_entries.append(np.arange(start, start + ci.size))
-        row_box = nxs
-        for j in range(n_c):
-            add(row_box + _NU * j + eye3, ucol(j) + eye3, 1.0)
-        row_rate = row_box + _NU * n_c
-        for j in range(1, n_c):
-            r = row_rate + _NU * (j - 1) + eye3
-            add(r, ucol(j) + eye3, 1.0)
-            add(r, ucol(j - 1) + eye3, -1.0)
-        n_con = row_rate + _NU * (n_c - 1)
-        self._n_con = n_con
-        self._row_box = row_box
-        self._row_rate = row_rate
-
-        a_mat, a_pos = _csc_with_map(np.concatenate(a_rows), np.concatenate(a_cols), (n_con, n_var))
-        self._ax = np.zeros(a_mat.nnz)
-        self._ax[a_pos] = np.concatenate(a_vals)
-        self._ax_a_idx = a_pos[np.stack(a_blk_entries)]  # (Np, nnz of the A_d block)
-        self._ax_b_idx = a_pos[np.stack(b_blk_entries)]  # (Np, nnz of the B_d block)
-
-        # ---- cost matrix pattern (upper triangle).
-        iu, ju = np.triu_indices(_NX)
-        self._triu = (iu, ju)
-        p_rows: list[npt.NDArray[np.int64]] = []
-        p_cols: list[npt.NDArray[np.int64]] = []
-        for k in range(1, n_p + 1):
-            p_rows.append(xcol(k) + iu)
-            p_cols.append(xcol(k) + ju)
-        n_stage = iu.size
-        for j in range(n_c):
-            p_rows.append(ucol(j) + eye3)
-            p_cols.append(ucol(j) + eye3)
-        p_mat, p_pos = _csc_with_map(np.concatenate(p_rows), np.concatenate(p_cols), (n_var, n_var))
-        self._px = np.zeros(p_mat.nnz)
-        stage_pos = p_pos[: n_stage * n_p].reshape(n_p, n_stage)
-        self._px_stage_idx = stage_pos[: n_p - 1]  # stages 1 .. Np-1
-        self._px_term_idx = stage_pos[n_p - 1]  # stage Np
-        u_pos = p_pos[n_stage * n_p :].reshape(n_c, _NU)
         p_n = np.asarray(cfg.p_diag, dtype=np.float64) * self._umax**2
-        mult = np.ones(n_c)
-        mult[-1] = n_p - n_c + 1  # blocked moves: u_{Nc-1} is applied Np - Nc + 1 times
-        # OSQP minimises 1/2 z^T P z + q^T z, hence the 2.
-        self._px[u_pos] = 2.0 * mult[:, None] * p_n[None, :]
-
-        self._q_vec = np.zeros(n_var)
-        self._l = np.zeros(n_con)
-        self._u = np.zeros(n_con)
-        self._l[row_box : row_box + _NU * n_c] = -1.0
-        self._u[row_box : row_box + _NU * n_c] = 1.0
-        self._l[row_rate:] = -np.tile(self._du_n, n_c - 1)
-        self._u[row_rate:] = np.tile(self._du_n, n_c - 1)
-
-        # ---- shift maps for the warm start (stage k <- k + 1, last repeated).
-        stage_src = np.minimum(np.arange(n_p + 1) + 1, n_p)
-        x_shift = (_NX * stage_src[:, None] + eye6[None, :]).ravel()
-        u_src = np.minimum(np.arange(n_c) + 1, n_c - 1)
-        u_shift = (nxs + _NU * u_src[:, None] + eye3[None, :]).ravel()
-        self._x_shift = np.concatenate([x_shift, u_shift])
-        box_shift = (row_box + _NU * u_src[:, None] + eye3[None, :]).ravel()
-        if n_c > 1:
-            r_src = np.minimum(np.arange(n_c - 1) + 1, n_c - 2)
-            rate_shift = (row_rate + _NU * r_src[:, None] + eye3[None, :]).ravel()
-        else:
-            rate_shift = np.zeros(0, dtype=np.int64)
-        self._y_shift = np.concatenate([x_shift, box_shift, rate_shift])
-
-        self._u_of_stage = [min(k, n_c - 1) for k in range(n_p)]  # move blocking
-        self._tau_prev = np.zeros(_NU)
+        self._qp = SparseQP(cfg.horizon_np, cfg.horizon_nc, cfg.discretisation, p_n, self._du_n)
+        self._tau_prev = np.zeros(NU)
         self._x_prev: FloatArray | None = None
         self._y_prev: FloatArray | None = None
 
-        # Views into the data vectors that _fill writes each step.
-        self._q2 = 2.0 * self._q
-        self._qf2 = 2.0 * self._qf
-        self._cz = np.zeros((_NX, _NX))
+        # What _fill writes each step: 2 Q and 2 Q_f of eq (17) (OSQP minimises
+        # 1/2 z^T P z + q^T z), zeta = C_z s + d_z, the measured state.
+        qf = cfg.q_diag if cfg.qf_diag is None else cfg.qf_diag
+        self._q2 = 2.0 * np.diag(np.asarray(cfg.q_diag, dtype=np.float64))
+        self._qf2 = 2.0 * np.diag(np.asarray(qf, dtype=np.float64))
+        self._cz = np.zeros((NX, NX))
         self._cz[:3, :3] = np.eye(3)
-        self._dz = np.zeros(_NX)
-        self._s0 = np.zeros(_NX)
-        self._eye = np.eye(_NX)
-        self._q_stage = self._q_vec[_NX : _NX * n_p].reshape(n_p - 1, _NX)
-        self._q_term = self._q_vec[_NX * n_p : _NX * (n_p + 1)]
-        self._l_s0 = self._l[:_NX]
-        self._u_s0 = self._u[:_NX]
-        self._l_dyn = self._l[_NX : _NX * (n_p + 1)].reshape(n_p, _NX)
-        self._u_dyn = self._u[_NX : _NX * (n_p + 1)].reshape(n_p, _NX)
-        self._l_u0 = self._l[row_box : row_box + _NU]
-        self._u_u0 = self._u[row_box : row_box + _NU]
+        self._dz = np.zeros(NX)
+        self._s0 = np.zeros(NX)
 
         # Fill values at a representative operating point (rest, psi = 0) before setup: OSQP
         # computes its scaling from the setup data and re-uses it for every update.
         self._fill(np.zeros(3), np.zeros(3), 0.0, None)
-        a_mat.data = self._ax.copy()
-        p_mat.data = self._px.copy()
+        self._solver = self._setup_solver()
+        self.setup_count += 1
+
+    def _setup_solver(self) -> osqp.OSQP:
+        """OSQP set up once on the QP's pattern and current values."""
+        cfg = self.cfg
+        p_mat, a_mat = self._qp.matrices()
         settings: dict[str, object] = {
             "verbose": False,
             "eps_abs": cfg.eps_abs,
@@ -566,83 +545,12 @@ class AdaptiveMPC:
         }
         if cfg.time_limit_s > 0.0:
             settings["time_limit"] = cfg.time_limit_s
-        self._solver = osqp.OSQP()
-        self._solver.setup(p_mat, self._q_vec, a_mat, self._l, self._u, **settings)
-        self.setup_count += 1
+        qp = self._qp
+        solver = osqp.OSQP()
+        solver.setup(p_mat, qp.q_vec, a_mat, qp.lower, qp.upper, **settings)
+        return solver
 
     # ------------------------------------------------------------------ model
-    def _continuous(
-        self,
-        eta_err: FloatArray,
-        nu: FloatArray,
-        psi_rad: float,
-        rel_vel_world: FloatArray | None,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Jacobian ``J``, input matrix ``B`` and affine term ``c`` of the error model."""
-        p = self.params
-        u, v, r = float(nu[0]), float(nu[1]), float(nu[2])
-        cps = math.cos(psi_rad)
-        sps = math.sin(psi_rad)
-        if rel_vel_world is None:
-            wx = wy = wr = 0.0
-        else:
-            # w = d/dt eta_ship = d/dt eta_err + R(psi) nu (eq 12)
-            wx = float(rel_vel_world[0]) + cps * u - sps * v
-            wy = float(rel_vel_world[1]) + sps * u + cps * v
-            wr = float(rel_vel_world[2]) + r
-        m11, m22, m33 = p.m11_kg, p.m22_kg, p.m33_kgm2
-        jac = np.zeros((_NX, _NX))
-        # kinematics, eqs (12)-(13): d/dt e_xy = w_xy - R(psi) [u, v], psi = psi_ref - e_psi
-        jac[0, 2] = -sps * u - cps * v
-        jac[0, 3] = -cps
-        jac[0, 4] = sps
-        jac[1, 2] = cps * u - sps * v
-        jac[1, 3] = -sps
-        jac[1, 4] = -cps
-        jac[2, 5] = -1.0
-        # dynamics, eq (11): C(nu) nu = [-m22 v r, m11 u r, (m22 - m11) u v],
-        # D(nu) nu = [(d11 + d11q |u|) u, ...]; d(|u| u)/du = 2 |u|.
-        jac[3, 3] = -(p.d11_lin + 2.0 * p.d11_quad * abs(u)) / m11
-        jac[3, 4] = m22 * r / m11
-        jac[3, 5] = m22 * v / m11
-        jac[4, 3] = -m11 * r / m22
-        jac[4, 4] = -(p.d22_lin + 2.0 * p.d22_quad * abs(v)) / m22
-        jac[4, 5] = -m11 * u / m22
-        jac[5, 3] = -(m22 - m11) * v / m33
-        jac[5, 4] = -(m22 - m11) * u / m33
-        jac[5, 5] = -(p.d33_lin + 2.0 * p.d33_quad * abs(r)) / m33
-        bmat = np.zeros((_NX, _NU))
-        bmat[3, 0] = 1.0 / m11
-        bmat[4, 1] = 1.0 / m22
-        bmat[5, 2] = 1.0 / m33
-        f0 = np.array(
-            [
-                wx - (cps * u - sps * v),
-                wy - (sps * u + cps * v),
-                wr - r,
-                (m22 * v * r - (p.d11_lin + p.d11_quad * abs(u)) * u) / m11,
-                (-m11 * u * r - (p.d22_lin + p.d22_quad * abs(v)) * v) / m22,
-                (-(m22 - m11) * u * v - (p.d33_lin + p.d33_quad * abs(r)) * r) / m33,
-            ]
-        )
-        s0 = np.concatenate([eta_err, nu])
-        c = f0 - jac @ s0
-        return jac, bmat, c
-
-    def _discretise(
-        self, jac: FloatArray, bmat: FloatArray, c: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        ts = self.cfg.ts_s
-        if self.cfg.discretisation == "euler":
-            # eq (17)'s constraint: zeta+ = zeta + (A zeta + B u) Ts
-            return self._eye + ts * jac, ts * bmat, ts * c
-        aug = np.zeros((_NX + _NU + 1, _NX + _NU + 1))
-        aug[:_NX, :_NX] = jac
-        aug[:_NX, _NX : _NX + _NU] = bmat
-        aug[:_NX, -1] = c
-        e = scipy.linalg.expm(aug * ts)
-        return e[:_NX, :_NX], e[:_NX, _NX : _NX + _NU], e[:_NX, -1]
-
     def linearise(
         self,
         eta_err: npt.ArrayLike,
@@ -671,8 +579,8 @@ class AdaptiveMPC:
         e = _vec3(eta_err, "eta_err")
         n = _vec3(nu, "nu")
         w = None if rel_vel_world is None else _vec3(rel_vel_world, "rel_vel_world")
-        jac, bmat, c = self._continuous(e, n, float(psi_rad), w)
-        a_d, b_d, c_d = self._discretise(jac, bmat, c)
+        jac, bmat, c = _continuous(self.params, e, n, float(psi_rad), w)
+        a_d, b_d, c_d = _discretise(jac, bmat, c, self.cfg.ts_s, self.cfg.discretisation)
         return LinearModel(a_d=a_d, b_d=b_d, c_d=c_d)
 
     def _fill(
@@ -682,14 +590,13 @@ class AdaptiveMPC:
         psi_rad: float,
         rel_vel_world: FloatArray | None,
     ) -> None:
-        """Write the operating point's values into the fixed-pattern data arrays."""
-        jac, bmat, c = self._continuous(eta_err, nu, psi_rad, rel_vel_world)
-        a_d, b_d, c_d = self._discretise(jac, bmat, c)
-        # Broadcast one block into all Np stages' positions at once (index maps from __init__).
-        self._ax[self._ax_a_idx] = -a_d.ravel()[self._a_flat]
+        """Write the operating point's values into the QP's fixed-pattern data arrays."""
+        jac, bmat, c = _continuous(self.params, eta_err, nu, psi_rad, rel_vel_world)
+        a_d, b_d, c_d = _discretise(jac, bmat, c, self.cfg.ts_s, self.cfg.discretisation)
         b_n = b_d * self._umax  # normalised input u = tau / u_max
-        self._ax[self._ax_b_idx] = -b_n.ravel()[self._b_flat]
         self._model = (a_d, b_n, c_d)
+        qp = self._qp
+        qp.write_model(a_d, b_n, c_d)
         # zeta = C_z s + d_z: position error, and its linearised rate J[:3] s + c[:3].
         cz = self._cz
         cz[3:, :] = jac[:3, :]
@@ -697,36 +604,17 @@ class AdaptiveMPC:
         dz[3:] = c[:3]
         czq = cz.T @ self._q2  # 2 C_z^T Q: OSQP minimises 1/2 z^T P z + q^T z
         czqf = cz.T @ self._qf2
-        iu, ju = self._triu
-        self._px[self._px_stage_idx] = (czq @ cz)[iu, ju]
-        self._px[self._px_term_idx] = (czqf @ cz)[iu, ju]
-        self._q_stage[:] = czq @ dz
-        self._q_term[:] = czqf @ dz
+        qp.write_cost(czq @ cz, czqf @ cz, czq @ dz, czqf @ dz)
         s0 = self._s0
         s0[:3] = eta_err
         s0[3:] = nu
-        self._l_s0[:] = s0
-        self._u_s0[:] = s0
-        self._l_dyn[:] = c_d
-        self._u_dyn[:] = c_d
-        tp = self._tau_prev / self._umax
-        np.maximum(-1.0, tp - self._du_n, out=self._l_u0)
-        np.minimum(1.0, tp + self._du_n, out=self._u_u0)
-
-    def _rollout(self, z: FloatArray) -> None:
-        """Overwrite the states in ``z`` by simulating the new model under ``z``'s inputs."""
-        a_d, b_n, c_d = self._model
-        bu = z[self._nxs :].reshape(self._nc, _NU) @ b_n.T + c_d  # (Nc, 6)
-        states = z[: self._nxs].reshape(self._np + 1, _NX)  # a view into z
-        states[0] = self._s0
-        a_t = a_d.T
-        for k, j in enumerate(self._u_of_stage):
-            states[k + 1] = states[k] @ a_t + bu[j]
+        qp.write_initial_state(s0)
+        qp.write_first_move_box(self._tau_prev / self._umax, self._du_n)
 
     # ------------------------------------------------------------------ control
     def reset(self) -> None:
         """Forget the previous command (back to zero thrust) and the warm start."""
-        self._tau_prev = np.zeros(_NU)
+        self._tau_prev = np.zeros(NU)
         self._x_prev = None
         self._y_prev = None
 
@@ -774,10 +662,8 @@ class AdaptiveMPC:
         """
         if self._x_prev is None:
             return None
-        states = self._x_prev[: self._nxs].reshape(self._np + 1, _NX).copy()
-        u_n = self._x_prev[self._nxs :].reshape(self._nc, _NU)
-        j = np.minimum(np.arange(self._np), self._nc - 1)
-        return states, u_n[j] * self._umax
+        states, u_n = self._qp.plan(self._x_prev)
+        return states, u_n * self._umax
 
     @property
     def tau_prev(self) -> FloatArray:
@@ -788,32 +674,6 @@ class AdaptiveMPC:
         lo = np.maximum(-self._umax, self._tau_prev - self._dumax)
         hi = np.minimum(self._umax, self._tau_prev + self._dumax)
         return lo, hi
-
-    def _fallback(
-        self,
-        eta_err: FloatArray,
-        nu: FloatArray,
-        psi_rad: float,
-        rel_vel_world: FloatArray | None,
-    ) -> FloatArray:
-        """Clipped PD of eq (14) on sanitised inputs (non-finite entries read as zero)."""
-        e = np.where(np.isfinite(eta_err), eta_err, 0.0)
-        n = np.where(np.isfinite(nu), nu, 0.0)
-        if math.isfinite(psi_rad):
-            c, s = math.cos(psi_rad), math.sin(psi_rad)
-            # body frame: e_b = R_2d(psi)^T e_world
-            e_b = np.array([c * e[0] + s * e[1], -s * e[0] + c * e[1], e[2]])
-        else:
-            # without a heading the world error cannot be rotated: damp only
-            e_b = np.array([0.0, 0.0, e[2]])
-            c, s = 1.0, 0.0
-        nu_err = -n
-        if rel_vel_world is not None and bool(np.all(np.isfinite(rel_vel_world))):
-            # rel_vel_world = v_ship - R(psi) nu, so R^T rel_vel_world = nu_ship_b - nu
-            rv = rel_vel_world
-            nu_err = np.array([c * rv[0] + s * rv[1], -s * rv[0] + c * rv[1], rv[2]])
-        tau = pd_control(e_b, nu_err, self._pd_gains)
-        return np.where(np.isfinite(tau), tau, 0.0)
 
     def _finish(
         self,
@@ -838,6 +698,23 @@ class AdaptiveMPC:
             solve_time_s=solve_time_s,
             step_time_s=time.perf_counter() - t_start,
         )
+
+    def _solve(self) -> Any:
+        """Update OSQP with the values :meth:`_fill` wrote, warm-start it and solve; the
+        result is OSQP's (``x``, ``y``, ``info``), ``last_info`` records its info."""
+        qp = self._qp
+        solver = self._solver
+        solver.update(q=qp.q_vec, l=qp.lower, u=qp.upper, Px=qp.px, Ax=qp.ax)
+        if self.cfg.warm_start:
+            shift = self.cfg.warm_start_mode == "shift"
+            x_ws, y_ws = qp.warm_start(self._x_prev, self._y_prev, shift)
+            # States re-simulated with the new model: the start satisfies every equality.
+            a_d, b_n, c_d = self._model
+            qp.rollout(x_ws, a_d, b_n, c_d, self._s0)
+            solver.warm_start(x=x_ws, y=y_ws)
+        res = solver.solve(raise_error=False)
+        self.last_info = _solver_info(res.info)
+        return res
 
     def step(
         self,
@@ -880,39 +757,12 @@ class AdaptiveMPC:
             and (w is None or bool(np.all(np.isfinite(w))))
         )
         if not finite:
-            tau = self._fallback(e, n, psi, w)
+            tau = _safe_command(e, n, psi, w, self._pd_gains)
             return self._finish(tau, False, "non-finite input", 0, 0.0, t_start)
 
         self._fill(e, n, psi, w)
-        solver = self._solver
-        solver.update(q=self._q_vec, l=self._l, u=self._u, Px=self._px, Ax=self._ax)
-        if self.cfg.warm_start:
-            if self._x_prev is not None and self._y_prev is not None:
-                if self.cfg.warm_start_mode == "shift":
-                    x_ws = self._x_prev[self._x_shift]
-                    y_ws = self._y_prev[self._y_shift]
-                else:
-                    x_ws = self._x_prev.copy()
-                    y_ws = self._y_prev
-            else:
-                x_ws = np.zeros(self._n_var)
-                y_ws = np.zeros(self._n_con)
-            # States re-simulated with the new model: the start satisfies every equality.
-            self._rollout(x_ws)
-            solver.warm_start(x=x_ws, y=y_ws)
-        res = solver.solve(raise_error=False)
+        res = self._solve()
         info = res.info
-        self.last_info = SolverInfo(
-            status=str(info.status),
-            status_val=int(info.status_val),
-            iterations=int(info.iter),
-            solve_time_s=float(info.solve_time),
-            run_time_s=float(info.run_time),
-            update_time_s=float(info.update_time),
-            obj_val=float(info.obj_val),
-            prim_res=float(info.prim_res),
-            dual_res=float(info.dual_res),
-        )
         accepted = info.status_val in _OK_STATUSES or (
             self.cfg.accept_inaccurate and info.status_val == _INACCURATE_STATUS
         )
@@ -920,14 +770,14 @@ class AdaptiveMPC:
         if accepted and x is not None and bool(np.all(np.isfinite(x))):
             self._x_prev = np.array(x, dtype=np.float64)
             self._y_prev = np.array(res.y, dtype=np.float64)
-            tau = self._x_prev[self._nxs : self._nxs + _NU] * self._umax
+            tau = self._qp.first_input(self._x_prev) * self._umax
             return self._finish(
                 tau, True, str(info.status), int(info.iter), float(info.solve_time), t_start
             )
         # A failed iterate is no basis for the next warm start: restart from zero.
         self._x_prev = None
         self._y_prev = None
-        tau = self._fallback(e, n, psi, w)
+        tau = _safe_command(e, n, psi, w, self._pd_gains)
         return self._finish(
             tau, False, str(info.status), int(info.iter), float(info.solve_time), t_start
         )

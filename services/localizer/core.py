@@ -25,7 +25,7 @@ import enum
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -254,6 +254,16 @@ _NEWTON_MAX_ITER = 30
 _NEWTON_TOL_M = 1e-10  # per metre of range
 
 
+class _Solved(NamedTuple):
+    """A position solved by eqs (18)-(21): ``e_b`` (m), the angles (rad) and the Jacobian
+    ``(j11, j12, j21, j22)`` of the path differences with respect to ``e_b``."""
+
+    e: NDArray[np.float64]
+    alpha: float
+    beta: float
+    jac: tuple[float, float, float, float]
+
+
 def _invalid(
     reason: FixReason,
     channel_snr_lin: NDArray[np.float64] | None = None,
@@ -281,6 +291,31 @@ def _invalid(
         cov_e_m2=_frozen(np.zeros((2, 2))),
         dphi_rad=_frozen(np.zeros(2) if dphi is None else dphi),
         freq_hz=float(freq_hz),
+    )
+
+
+def _valid_fix(
+    solved: _Solved,
+    range_m: float,
+    channel_snr_lin: NDArray[np.float64],
+    aoa_std: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    dphi: NDArray[np.float64],
+    freq_hz: float,
+) -> Fix:
+    return Fix(
+        valid=True,
+        reason=FixReason.OK,
+        alpha_rad=solved.alpha,
+        beta_rad=solved.beta,
+        snr_db=float(10.0 * np.log10(np.mean(channel_snr_lin))),
+        channel_snr_db=_frozen(10.0 * np.log10(channel_snr_lin)),
+        e_b_m=_frozen(solved.e),
+        range_m=range_m,
+        aoa_std_rad=_frozen(aoa_std),
+        cov_e_m2=_frozen(cov),
+        dphi_rad=_frozen(dphi),
+        freq_hz=freq_hz,
     )
 
 
@@ -381,6 +416,364 @@ def _row_median(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return (part[:, h - 1] + part[:, h]) / 2.0
 
 
+def _scaled_samples(
+    samples: NDArray[np.floating] | NDArray[np.integer], depth_m: float, gain: float
+) -> NDArray[np.float64] | FixReason:
+    """The buffer in input units, or why it cannot give a fix.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (4, N)
+        Channels 1-4, float input units or integer ADC counts (never modified).
+    depth_m : float
+        Depth of the array centre below the beacon, m.
+    gain : float
+        Counts per input unit.
+
+    Returns
+    -------
+    ndarray, shape (4, N), or FixReason
+        ``samples / gain`` as float64 (a new array), or NONFINITE_INPUT / INVALID_DEPTH.
+
+    Raises
+    ------
+    ValueError
+        When ``samples`` is not 2-D with 4 rows and at least 8 columns.
+    """
+    x_in = np.asarray(samples)
+    if x_in.ndim != 2 or x_in.shape[0] != 4 or x_in.shape[1] < 8:
+        raise ValueError(f"samples: must have shape (4, N >= 8), got {x_in.shape}")
+    if not (math.isfinite(gain) and gain > 0.0):
+        return FixReason.NONFINITE_INPUT
+    x = x_in.astype(np.float64)  # a new array: the input is never touched
+    if gain != 1.0:
+        x /= gain
+    if not (np.all(np.isfinite(x)) and math.isfinite(depth_m)):
+        return FixReason.NONFINITE_INPUT
+    if depth_m <= 0.0:
+        return FixReason.INVALID_DEPTH
+    return x
+
+
+def _spectrum(x: NDArray[np.float64]) -> tuple[NDArray[np.complex128], NDArray[np.float64]]:
+    """Real FFT of each channel, without a window, and its power (Algorithm 1, line 1).
+
+    No window is applied: phase is what matters, and at the defaults (100 Hz, 500 samples at
+    10 kHz) the tone is exactly 5 cycles, bin-centred, so the rectangular window is exact and
+    the FFT phase attains the CRB. An off-bin tone shifts every channel's phase by the same
+    amount, which cancels in the difference; only the small leakage of the negative-frequency
+    image (relative size about ``sin(pi delta) / (pi (2 k + delta))`` for a tone ``delta`` bins
+    off bin k) differs between channels. Example: a 1 m/s closing speed Doppler-shifts the
+    tone by 0.07 Hz (0.003 bin), which costs about 0.2 mrad of phase difference, ~5 mm at 6 m.
+
+    Parameters
+    ----------
+    x : ndarray, shape (4, N)
+        Channels 1-4, input units.
+
+    Returns
+    -------
+    spec : ndarray, complex, shape (4, N // 2 + 1)
+        ``rfft`` of each channel.
+    power : ndarray, shape (4, N // 2 + 1)
+        ``|spec|^2``, (input units)^2; not finite for astronomically large samples.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        spec = np.fft.rfft(x, axis=1)  # (4, n // 2 + 1)
+        power = spec.real**2 + spec.imag**2
+    return spec, power
+
+
+def _peak_bin(power: NDArray[np.float64], n: int, cfg: LocalizerConfig) -> tuple[int, float]:
+    """Bin of the beacon's tone: the peak of the channel-summed power (Algorithm 1, line 2).
+
+    The peak is taken from the power summed over the four channels, not per channel as in
+    Algorithm 1: the phase difference is only meaningful when both phases come from the same
+    bin, and the sum is the better (non-coherent) detector of the common tone at low SNR.
+
+    Parameters
+    ----------
+    power : ndarray, shape (4, N // 2 + 1)
+        Power spectrum of each channel.
+    n : int
+        Samples per channel N.
+    cfg : LocalizerConfig
+        Sets the bins searched (``expected_freq_hz``, ``freq_search_hz``) and ``fs_hz``.
+
+    Returns
+    -------
+    k : int
+        Peak bin.
+    f_peak : float
+        Its frequency, Hz.
+    """
+    freqs, search_idx = _search_bins(n, cfg.fs_hz, cfg.expected_freq_hz, cfg.freq_search_hz)
+    total = power.sum(axis=0)
+    k = int(search_idx[np.argmax(total[search_idx])])
+    return k, float(freqs[k])
+
+
+def _channel_snr(power: NDArray[np.float64], n: int, k: int) -> NDArray[np.float64]:
+    """Estimated SNR of each channel at the peak bin, linear.
+
+    Noise power per bin ``P_n`` = median of ``|X_k|^2`` over the bins outside the peak +-2
+    bins, DC and Nyquist, divided by ln 2 (the median of an exponential variable is ln 2 times
+    its mean; the median ignores leakage and interferers); signal power ``P_s`` = sum of
+    ``|X_k|^2`` over the peak +-1 bins minus ``3 P_n`` (so an off-bin tone is not
+    under-counted). With ``|X|^2 = (N A / 2)^2`` for the tone and ``N sigma^2`` per noise bin,
+    ``SNR = A^2 / (2 sigma^2) = 2 P_s / (N P_n)``.
+
+    Parameters
+    ----------
+    power : ndarray, shape (4, N // 2 + 1)
+        Power spectrum of each channel.
+    n : int
+        Samples per channel N.
+    k : int
+        Peak bin.
+
+    Returns
+    -------
+    ndarray, shape (4,)
+        SNR ``A^2 / (2 sigma^2)`` of each channel, linear, clipped to [1e-12, 1e30].
+    """
+    n_bins = power.shape[1]
+    p_noise = _row_median(power[:, _noise_bins(n, k)]) / math.log(2.0)
+    sig_bins = slice(max(k - 1, 1), min(k + 2, n_bins))
+    n_sig = sig_bins.stop - sig_bins.start
+    p_sig = power[:, sig_bins].sum(axis=1) - n_sig * p_noise
+    tiny = np.finfo(np.float64).tiny
+    snr_lin = np.where(p_sig > 0.0, 2.0 * p_sig / (n * np.maximum(p_noise, tiny)), _SNR_FLOOR_LIN)
+    return np.clip(snr_lin, _SNR_FLOOR_LIN, 1e30)
+
+
+def _phase_differences(spec: NDArray[np.complex128], k: int) -> NDArray[np.float64]:
+    """``dphi_12 = Phi_2 - Phi_1`` and ``dphi_34 = Phi_4 - Phi_3`` at bin k (Algorithm 1).
+
+    Parameters
+    ----------
+    spec : ndarray, complex, shape (4, N // 2 + 1)
+        ``rfft`` of each channel.
+    k : int
+        Peak bin.
+
+    Returns
+    -------
+    ndarray, shape (2,)
+        The two phase differences wrapped to (-pi, pi], rad.
+    """
+    phi = np.angle(spec[:, k])
+    dphi = np.angle(np.exp(1j * np.array([phi[1] - phi[0], phi[3] - phi[2]])))  # (-pi, pi]
+    if dphi[0] == -math.pi:
+        dphi[0] = math.pi
+    if dphi[1] == -math.pi:
+        dphi[1] = math.pi
+    return dphi
+
+
+def _direction_cosines(
+    dphi: NDArray[np.float64], lam: float, b12: float, b34: float
+) -> tuple[NDArray[np.float64], float, float]:
+    """Path differences (eq 18) and ``cos(alpha)``, ``cos(beta)`` (eq 19).
+
+    Parameters
+    ----------
+    dphi : ndarray, shape (2,)
+        ``dphi_12``, ``dphi_34``, rad.
+    lam : float
+        Wavelength ``v_a / f``, m.
+    b12, b34 : float
+        Baselines of the pairs 1-2 and 3-4, m.
+
+    Returns
+    -------
+    dd : ndarray, shape (2,)
+        Path differences ``d1 - d2``, ``d3 - d4``, m.
+    u, v : float
+        ``cos(alpha)``, ``cos(beta)``; outside [-1, 1] when eq (19) has no solution.
+    """
+    dd = dphi * lam / (2.0 * math.pi)  # path differences d1 - d2, d3 - d4 (eq 18)
+    u, v = dd[0] / b12, dd[1] / b34  # cos(alpha), cos(beta) (eq 19)
+    return dd, u, v
+
+
+def _far_field_position(
+    u: float, v: float, h: float, max_range_m: float
+) -> tuple[NDArray[np.float64], float] | None:
+    """Horizontal position of the ship from the direction cosines and the depth (eq 21).
+
+    Parameters
+    ----------
+    u, v : float
+        ``cos(alpha)``, ``cos(beta)``, each in [-1, 1].
+    h : float
+        Depth of the array centre below the beacon, m (> 0).
+    max_range_m : float
+        Farthest slant range accepted, m.
+
+    Returns
+    -------
+    (e, den) or None
+        ``e_b`` (ndarray, shape (2,), body x and y, m) and ``|cos psi_inc| = h / r``; None
+        when no direction towards the surface fits or the range would exceed ``max_range_m``.
+    """
+    den2 = 1.0 - u * u - v * v  # sin^2 alpha - cos^2 beta = cos^2 psi_inc
+    if den2 <= 0.0 or h / math.sqrt(den2) > max_range_m:
+        return None
+    den = math.sqrt(den2)
+    return np.array([h * u / den, h * v / den]), den  # eq (21)
+
+
+def _plane_jacobian(
+    e: NDArray[np.float64], h: float, den: float, b12: float, b34: float
+) -> tuple[float, float, float, float]:
+    """Jacobian of the plane-wave path differences (eqs 18, 21) with respect to ``e_b``.
+
+    Parameters
+    ----------
+    e : ndarray, shape (2,)
+        ``e_b`` of eq (21), m.
+    h : float
+        Depth, m.
+    den : float
+        ``h / r``.
+    b12, b34 : float
+        Baselines, m.
+
+    Returns
+    -------
+    tuple of float
+        ``(j11, j12, j21, j22)``: d(d1 - d2)/d(ex, ey), d(d3 - d4)/d(ex, ey), dimensionless.
+    """
+    r3 = (h / den) ** 3
+    j11, j12 = b12 * (e[1] ** 2 + h * h) / r3, -b12 * e[0] * e[1] / r3
+    j21, j22 = -b34 * e[0] * e[1] / r3, b34 * (e[0] ** 2 + h * h) / r3
+    return j11, j12, j21, j22
+
+
+def _spherical_position(
+    e: NDArray[np.float64], dd: NDArray[np.float64], h: float, b12: float, b34: float
+) -> _Solved | None:
+    """The far-field fix refined on the exact spherical-wave path differences.
+
+    Parameters
+    ----------
+    e : ndarray, shape (2,)
+        Far-field ``e_b`` of eq (21), m: the start of the Newton steps.
+    dd : ndarray, shape (2,)
+        Measured path differences ``d1 - d2``, ``d3 - d4`` (eq 18), m.
+    h : float
+        Depth, m.
+    b12, b34 : float
+        Baselines, m.
+
+    Returns
+    -------
+    _Solved or None
+        The refined ``e_b``, the angles of the refined direction to body x and y (consistent
+        with ``e_b``) and the exact path differences' Jacobian there; None when the Newton
+        steps did not converge.
+    """
+    ex, ey, converged = _refine_spherical(
+        float(e[0]), float(e[1]), float(dd[0]), float(dd[1]), h, b12, b34
+    )
+    if not converged:
+        return None
+    _, _, j11, j12, j21, j22 = _path_diffs(ex, ey, h, b12, b34)
+    # Report the angles of the refined direction, consistent with e_b.
+    r_ref = math.sqrt(ex * ex + ey * ey + h * h)
+    alpha, beta = math.acos(ex / r_ref), math.acos(ey / r_ref)
+    return _Solved(np.array([ex, ey]), alpha, beta, (j11, j12, j21, j22))
+
+
+def _predicted_covariance(
+    snr_lin: NDArray[np.float64],
+    n: int,
+    lam: float,
+    alpha: float,
+    beta: float,
+    jac: tuple[float, float, float, float],
+    cfg: LocalizerConfig,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Predicted std of the angles and covariance of ``e_b`` from the phase CRB.
+
+    The CRB phase variance of each channel (:func:`phase_crb_std_rad`, plus the known
+    ``phase_uncertainty_std_rad``) gives that of the path differences; eq (19) maps it to the
+    angles, the inverse Jacobian of the path differences to ``e_b`` (first order).
+
+    Parameters
+    ----------
+    snr_lin : ndarray, shape (4,)
+        SNR of each channel, linear.
+    n : int
+        Samples per channel N.
+    lam : float
+        Wavelength, m.
+    alpha, beta : float
+        Angles to body x and y, rad (in (0, pi) for a valid fix).
+    jac : tuple of float
+        ``(j11, j12, j21, j22)``, d(path differences)/d(e_b).
+    cfg : LocalizerConfig
+        Baselines and phase uncertainty.
+
+    Returns
+    -------
+    aoa_std : ndarray, shape (2,)
+        Std of ``alpha`` and ``beta``, rad.
+    cov : ndarray, shape (2, 2)
+        Covariance of ``e_b``, m^2, symmetric; either may be non-finite near the horizon.
+    """
+    b12, b34 = cfg.baseline_12_m, cfg.baseline_34_m
+    var_phi = phase_crb_std_rad(snr_lin, n) ** 2 + cfg.phase_uncertainty_std_rad**2
+    var_dphi = np.array([var_phi[0] + var_phi[1], var_phi[2] + var_phi[3]])
+    var_dd = var_dphi * (lam / (2.0 * math.pi)) ** 2
+    sin_a, sin_b = math.sin(alpha), math.sin(beta)  # > 0 for a valid fix (den2 > 0)
+    aoa_std = np.sqrt(var_dd) / np.array([b12 * sin_a, b34 * sin_b])  # via eq (19)
+    j11, j12, j21, j22 = jac
+    det = j11 * j22 - j12 * j21
+    jinv = np.array([[j22, -j12], [-j21, j11]]) / det
+    cov = (jinv * var_dd) @ jinv.T  # J^-1 diag(var_dd) J^-T
+    cov = 0.5 * (cov + cov.T)
+    return aoa_std, cov
+
+
+def _solve_position(
+    dphi: NDArray[np.float64], h: float, lam: float, cfg: LocalizerConfig
+) -> _Solved | tuple[FixReason, float, float]:
+    """Position of the ship from the phase differences and the depth (eqs 18-21).
+
+    Parameters
+    ----------
+    dphi : ndarray, shape (2,)
+        ``dphi_12``, ``dphi_34``, rad.
+    h : float
+        Depth of the array centre below the beacon, m (> 0).
+    lam : float
+        Wavelength ``v_a / f``, m.
+    cfg : LocalizerConfig
+        Baselines, ``max_range_m`` and ``wave_model``.
+
+    Returns
+    -------
+    _Solved or (FixReason, alpha, beta)
+        The solution, or why there is none with the angles known by then (0 when not yet).
+    """
+    b12, b34 = cfg.baseline_12_m, cfg.baseline_34_m
+    dd, u, v = _direction_cosines(dphi, lam, b12, b34)  # eqs (18), (19)
+    if abs(u) > 1.0 or abs(v) > 1.0:
+        return FixReason.ARCCOS_DOMAIN, 0.0, 0.0
+    alpha, beta = math.acos(u), math.acos(v)  # eq (19)
+    far = _far_field_position(u, v, h, cfg.max_range_m)  # eq (21)
+    if far is None:
+        return FixReason.BELOW_HORIZON, alpha, beta
+    e, den = far
+    # jac = d(path differences)/d(e); its inverse maps the path-difference noise to e.
+    if cfg.wave_model == "spherical":
+        refined = _spherical_position(e, dd, h, b12, b34)
+        return (FixReason.NO_CONVERGENCE, alpha, beta) if refined is None else refined
+    return _Solved(e, alpha, beta, _plane_jacobian(e, h, den, b12, b34))
+
+
 def localize(
     samples: NDArray[np.floating] | NDArray[np.integer],
     depth_m: float,
@@ -391,29 +784,11 @@ def localize(
 ) -> Fix:
     """Estimate the ship's body-frame relative position from one buffer (Algorithm 1).
 
-    Steps: real FFT of each channel without a window; peak bin of the channel-summed power
-    spectrum; phase of each channel at that bin; ``dphi_12 = Phi_2 - Phi_1`` and
-    ``dphi_34 = Phi_4 - Phi_3`` wrapped to (-pi, pi]; ``alpha``, ``beta`` from eq (19); ``e_b``
-    from eq (21) (optionally refined on the spherical-wave model, see ``cfg.wave_model``).
-
-    No window is applied: phase is what matters, and at the defaults (100 Hz, 500 samples at
-    10 kHz) the tone is exactly 5 cycles, bin-centred, so the rectangular window is exact and
-    the FFT phase attains the CRB. An off-bin tone shifts every channel's phase by the same
-    amount, which cancels in the difference; only the small leakage of the negative-frequency
-    image (relative size about ``sin(pi delta) / (pi (2 k + delta))`` for a tone ``delta`` bins
-    off bin k) differs between channels. Example: a 1 m/s closing speed Doppler-shifts the
-    tone by 0.07 Hz (0.003 bin), which costs about 0.2 mrad of phase difference, ~5 mm at 6 m.
-
-    The peak is taken from the power summed over the four channels, not per channel as in
-    Algorithm 1: the phase difference is only meaningful when both phases come from the same
-    bin, and the sum is the better (non-coherent) detector of the common tone at low SNR.
-
-    SNR estimator, per channel: noise power per bin ``P_n`` = median of ``|X_k|^2`` over the
-    bins outside the peak +-2 bins, DC and Nyquist, divided by ln 2 (the median of an
-    exponential variable is ln 2 times its mean; the median ignores leakage and interferers);
-    signal power ``P_s`` = sum of ``|X_k|^2`` over the peak +-1 bins minus ``3 P_n`` (so an
-    off-bin tone is not under-counted). With ``|X|^2 = (N A / 2)^2`` for the tone and
-    ``N sigma^2`` per noise bin, ``SNR = A^2 / (2 sigma^2) = 2 P_s / (N P_n)``.
+    Its steps, a function each: FFT of each channel (:func:`_spectrum`), peak bin
+    (:func:`_peak_bin`), SNR per channel (:func:`_channel_snr`), phase differences
+    (:func:`_phase_differences`), position by eqs (18)-(21), optionally refined on the
+    spherical-wave model (:func:`_solve_position`), predicted covariance
+    (:func:`_predicted_covariance`).
 
     Parameters
     ----------
@@ -438,123 +813,35 @@ def localize(
     ValueError
         When ``samples`` is not 2-D with 4 rows and at least 8 columns.
     """
-    x_in = np.asarray(samples)
-    if x_in.ndim != 2 or x_in.shape[0] != 4 or x_in.shape[1] < 8:
-        raise ValueError(f"samples: must have shape (4, N >= 8), got {x_in.shape}")
-    if not (math.isfinite(gain) and gain > 0.0):
-        return _invalid(FixReason.NONFINITE_INPUT)
-    x = x_in.astype(np.float64)  # a new array: the input is never touched
-    if gain != 1.0:
-        x /= gain
-    if not (np.all(np.isfinite(x)) and math.isfinite(depth_m)):
-        return _invalid(FixReason.NONFINITE_INPUT)
-    if depth_m <= 0.0:
-        return _invalid(FixReason.INVALID_DEPTH)
-
+    x = _scaled_samples(samples, depth_m, gain)
+    if isinstance(x, FixReason):
+        return _invalid(x)
     n = x.shape[1]
-    with np.errstate(over="ignore", invalid="ignore"):
-        spec = np.fft.rfft(x, axis=1)  # (4, n // 2 + 1)
-        power = spec.real**2 + spec.imag**2
+    spec, power = _spectrum(x)
     if not np.all(np.isfinite(power)):  # finite but astronomically large samples
         return _invalid(FixReason.NONFINITE_INPUT)
-    n_bins = power.shape[1]
-    freqs, search_idx = _search_bins(n, cfg.fs_hz, cfg.expected_freq_hz, cfg.freq_search_hz)
-    total = power.sum(axis=0)
-    k = int(search_idx[np.argmax(total[search_idx])])
-    f_peak = float(freqs[k])
-
-    # SNR per channel (see docstring)
-    p_noise = _row_median(power[:, _noise_bins(n, k)]) / math.log(2.0)
-    sig_bins = slice(max(k - 1, 1), min(k + 2, n_bins))
-    n_sig = sig_bins.stop - sig_bins.start
-    p_sig = power[:, sig_bins].sum(axis=1) - n_sig * p_noise
-    tiny = np.finfo(np.float64).tiny
-    snr_lin = np.where(p_sig > 0.0, 2.0 * p_sig / (n * np.maximum(p_noise, tiny)), _SNR_FLOOR_LIN)
-    snr_lin = np.clip(snr_lin, _SNR_FLOOR_LIN, 1e30)
-
-    phi = np.angle(spec[:, k])
-    dphi = np.angle(np.exp(1j * np.array([phi[1] - phi[0], phi[3] - phi[2]])))  # (-pi, pi]
-    if dphi[0] == -math.pi:
-        dphi[0] = math.pi
-    if dphi[1] == -math.pi:
-        dphi[1] = math.pi
-
+    k, f_peak = _peak_bin(power, n, cfg)
+    snr_lin = _channel_snr(power, n, k)
+    dphi = _phase_differences(spec, k)
+    reject = functools.partial(_invalid, channel_snr_lin=snr_lin, dphi=dphi, freq_hz=f_peak)
     if cfg.reject_clipped and clipped:
-        return _invalid(FixReason.CLIPPED, snr_lin, dphi=dphi, freq_hz=f_peak)
+        return reject(FixReason.CLIPPED)
     if np.any(10.0 * np.log10(snr_lin) < cfg.min_snr_db):
-        return _invalid(FixReason.LOW_SNR, snr_lin, dphi=dphi, freq_hz=f_peak)
+        return reject(FixReason.LOW_SNR)
 
     f_ac = cfg.expected_freq_hz if cfg.expected_freq_hz is not None else f_peak
     lam = cfg.sound_speed_mps / f_ac
-    b12, b34 = cfg.baseline_12_m, cfg.baseline_34_m
-    dd = dphi * lam / (2.0 * math.pi)  # path differences d1 - d2, d3 - d4 (eq 18)
-    u, v = dd[0] / b12, dd[1] / b34  # cos(alpha), cos(beta) (eq 19)
-    if abs(u) > 1.0 or abs(v) > 1.0:
-        return _invalid(FixReason.ARCCOS_DOMAIN, snr_lin, dphi=dphi, freq_hz=f_peak)
-    alpha, beta = math.acos(u), math.acos(v)  # eq (19)
-    den2 = 1.0 - u * u - v * v  # sin^2 alpha - cos^2 beta = cos^2 psi_inc
     h = float(depth_m)
-    if den2 <= 0.0 or h / math.sqrt(den2) > cfg.max_range_m:
-        return _invalid(
-            FixReason.BELOW_HORIZON, snr_lin, alpha=alpha, beta=beta, dphi=dphi, freq_hz=f_peak
-        )
-    den = math.sqrt(den2)
-    e = np.array([h * u / den, h * v / den])  # eq (21)
-
-    # j = d(path differences)/d(e); its inverse maps the path-difference noise to e.
-    if cfg.wave_model == "spherical":
-        ex, ey, converged = _refine_spherical(
-            float(e[0]), float(e[1]), float(dd[0]), float(dd[1]), h, b12, b34
-        )
-        if not converged:
-            return _invalid(
-                FixReason.NO_CONVERGENCE,
-                snr_lin,
-                alpha=alpha,
-                beta=beta,
-                dphi=dphi,
-                freq_hz=f_peak,
-            )
-        e = np.array([ex, ey])
-        _, _, j11, j12, j21, j22 = _path_diffs(ex, ey, h, b12, b34)
-        # Report the angles of the refined direction, consistent with e_b.
-        r_ref = math.sqrt(ex * ex + ey * ey + h * h)
-        alpha, beta = math.acos(ex / r_ref), math.acos(ey / r_ref)
-    else:
-        r3 = (h / den) ** 3
-        j11, j12 = b12 * (e[1] ** 2 + h * h) / r3, -b12 * e[0] * e[1] / r3
-        j21, j22 = -b34 * e[0] * e[1] / r3, b34 * (e[0] ** 2 + h * h) / r3
+    solved = _solve_position(dphi, h, lam, cfg)
+    if not isinstance(solved, _Solved):
+        reason, alpha, beta = solved
+        return reject(reason, alpha=alpha, beta=beta)
+    e, alpha, beta, jac = solved
     range_m = float(math.sqrt(e[0] ** 2 + e[1] ** 2 + h * h))
-
-    # Predicted covariance: CRB phase variance per channel (+ known phase uncertainty).
-    var_phi = phase_crb_std_rad(snr_lin, n) ** 2 + cfg.phase_uncertainty_std_rad**2
-    var_dphi = np.array([var_phi[0] + var_phi[1], var_phi[2] + var_phi[3]])
-    var_dd = var_dphi * (lam / (2.0 * math.pi)) ** 2
-    sin_a, sin_b = math.sin(alpha), math.sin(beta)  # > 0 for a valid fix (den2 > 0)
-    aoa_std = np.sqrt(var_dd) / np.array([b12 * sin_a, b34 * sin_b])  # via eq (19)
-    det = j11 * j22 - j12 * j21
-    jinv = np.array([[j22, -j12], [-j21, j11]]) / det
-    cov = (jinv * var_dd) @ jinv.T  # J^-1 diag(var_dd) J^-T
-    cov = 0.5 * (cov + cov.T)
+    aoa_std, cov = _predicted_covariance(snr_lin, n, lam, alpha, beta, jac, cfg)
     if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(aoa_std))):
-        return _invalid(
-            FixReason.BELOW_HORIZON, snr_lin, alpha=alpha, beta=beta, dphi=dphi, freq_hz=f_peak
-        )
-
-    return Fix(
-        valid=True,
-        reason=FixReason.OK,
-        alpha_rad=alpha,
-        beta_rad=beta,
-        snr_db=float(10.0 * np.log10(np.mean(snr_lin))),
-        channel_snr_db=_frozen(10.0 * np.log10(snr_lin)),
-        e_b_m=_frozen(e),
-        range_m=range_m,
-        aoa_std_rad=_frozen(aoa_std),
-        cov_e_m2=_frozen(cov),
-        dphi_rad=_frozen(dphi),
-        freq_hz=f_peak,
-    )
+        return reject(FixReason.BELOW_HORIZON, alpha=alpha, beta=beta)
+    return _valid_fix(solved, range_m, snr_lin, aoa_std, cov, dphi, f_peak)
 
 
 __all__ = [
