@@ -35,8 +35,8 @@ class Listener:
         self.dones: list[tuple[float, bytes]] = []
         self.alive_seen = False
         # One subscription takes in everything of the run (truth included, for the checks of
-        # meaning, hil/meaning.py, in arrival order) and routes NAME's outputs, the clock and
-        # NAME's dones to their lists: one callback per message.
+        # meaning, hil/bringup/meaning.py, in arrival order) and routes NAME's outputs, the
+        # clock and NAME's dones to their lists: one callback per message.
         self.everything: list[tuple[str, bytes]] = []
         routes: dict[str, list[tuple[float, bytes]]] = {t.suffix: self.msgs[t.name] for t in topics}
         routes[TOPICS["tick"].suffix] = self.ticks

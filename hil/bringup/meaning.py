@@ -1,6 +1,6 @@
 """Checks of meaning: does a device's output agree with the run's truth and with its emulated twin?
 
-``hil check NAME`` (``hil/check.py``) first checks the form of NAME's messages (decode, rate,
+``hil check NAME`` (``hil/bringup/form.py``) first checks the form of NAME's messages (decode, rate,
 sequence, windows); the functions here then judge what the numbers *mean*, over decoded
 messages, the same way on a live run and on a recording (``--recording``), on the messages'
 header times:
@@ -1013,5 +1013,5 @@ def meaning_checks(name: str, obs: Observed) -> list[Check]:
     if name == "ship":
         return [Check(None, "meaning", "ship is the truth itself: nothing to compare it with")]
     if fn is None:
-        return [Check(None, "meaning", f"no check of meaning for {name} (hil/meaning.py)")]
+        return [Check(None, "meaning", f"no check of meaning for {name} (hil/bringup/meaning.py)")]
     return fn(obs)

@@ -182,7 +182,7 @@ def write_results(
 ) -> dict[str, Any]:
     """metrics.json, series.csv and figure.png of one run into ``out_dir``; returns the
     metrics document. ``hil run`` calls it on what its launcher collected, ``hil report`` on
-    what a recording holds (hil/report.py), so both compute the same figures."""
+    what a recording holds (hil/results/report.py), so both compute the same figures."""
     out_dir.mkdir(parents=True, exist_ok=True)
     doc, series = metrics_document(sc, rec)
     offload = offload_accounting(sc, rec, series, out_dir)
@@ -207,7 +207,8 @@ def write_results(
 def offload_accounting(
     sc: Scenario, rec: RunRecord, series: Any, out_dir: Path
 ) -> tuple[dict[str, Any], dict[str, Any]] | None:
-    """metrics.json ``data`` and the figure's data series of an offload run (hil/offload.py)."""
+    """metrics.json ``data`` and the figure's data series of an offload run
+    (hil/results/offload.py)."""
     if not sc.offload.enabled:
         return None
     from hil.results.offload import data_metrics, data_series

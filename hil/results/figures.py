@@ -180,7 +180,7 @@ def plot_runs(
     height d_C; log10 of the bit rate with the 10 Mbps line; pointing error psi with Psi_C.
     Every time axis marks the faults (:func:`mark_faults`; ``events``: the launcher's
     service events of a single run).
-    With ``data`` (metrics.json ``data`` and its series, hil/offload.py) a third row shows
+    With ``data`` (metrics.json ``data`` and its series, hil/results/offload.py) a third row shows
     the optical data offload.
     """
     import matplotlib

@@ -362,7 +362,7 @@ def measure_hop(
 
 
 def measure_hop_netns(n: int) -> dict[str, Any]:
-    """The hop of :func:`measure_hop` from one network namespace to another (hil/netns.py):
+    """The hop of :func:`measure_hop` from one network namespace to another (hil/harness/netns.py):
     ``hop_netns_us_p50``/``_p99``, or None and ``hop_netns_skipped`` with the reason."""
     from hil.harness.netns import NetnsLab, unavailable
 
