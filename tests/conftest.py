@@ -77,19 +77,42 @@ def out_dir(tmp_path: Path) -> Path:
     return tmp_path / "run"
 
 
+class CliRun:
+    """A ``hil`` command started in the background (``cwd``), its output kept in files."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.args = [sys.executable, "-m", "hil", *args]
+        self._stdout, self._stderr = cwd / "stdout.txt", cwd / "stderr.txt"
+        with open(self._stdout, "wb") as out, open(self._stderr, "wb") as err:
+            self.proc = subprocess.Popen(self.args, cwd=cwd, stdout=out, stderr=err)
+
+    def completed(self, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
+        """Wait for it (killed after ``timeout_s``) and return what it did."""
+        try:
+            self.proc.wait(timeout=timeout_s)
+        finally:
+            self.stop()
+        read = lambda p: p.read_text(encoding="utf-8", errors="replace")  # noqa: E731
+        return subprocess.CompletedProcess(
+            self.args, self.proc.returncode, read(self._stdout), read(self._stderr)
+        )
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:  # its services follow it (PR_SET_PDEATHSIG)
+            self.proc.kill()
+            self.proc.wait()
+
+
 @pytest.fixture(scope="session")
-def nominal_cli_run(
-    tmp_path_factory: pytest.TempPathFactory,
-) -> tuple[subprocess.CompletedProcess[str], Path]:
-    """``hil run nominal --controller pd`` (100 s, lockstep) as a user types it, run once for
-    the tests that judge it (its results, and the behaviour digests); (process, OUT)."""
+def nominal_cli_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[CliRun, Path]]:
+    """``hil run nominal --controller pd`` (100 s, lockstep) as a user types it, started once,
+    in the background, for the tests that judge it (its results, and the behaviour digests,
+    which run their own beside it); (the run, OUT)."""
     cwd = tmp_path_factory.mktemp("nominal_cli")
     out = cwd / "nominal"
-    proc = subprocess.run(
-        [sys.executable, "-m", "hil", "run", "nominal", "--controller", "pd", "--out", str(out)],
-        cwd=cwd, capture_output=True, text=True, timeout=300.0, check=False,
-    )  # fmt: skip
-    return proc, out
+    run = CliRun(["run", "nominal", "--controller", "pd", "--out", str(out)], cwd)
+    yield run, out
+    run.stop()
 
 
 class FakeBus:

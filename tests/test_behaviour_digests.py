@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import CliRun
+
 pytestmark = pytest.mark.multiproc
 
 DIGESTS: dict[str, tuple[str, str]] = {  # scenario: (series.csv, metrics.json), SHA-256
@@ -59,13 +61,13 @@ def _stack_changes() -> list[str]:
 
 
 def test_three_lockstep_runs_give_the_same_bytes(
-    nominal_cli_run: tuple[subprocess.CompletedProcess[str], Path],
+    nominal_cli_run: tuple[CliRun, Path],
     tmp_path: Path,
     no_orphans: None,
 ) -> None:
-    # The two other runs side by side: each keeps about one core busy (lockstep), so on two
-    # cores they take the time of one. Their output goes to files (a pipe nobody reads while
-    # waiting for the other could fill).
+    # The two other runs beside the nominal one (started by its fixture): each keeps about
+    # one core busy (lockstep), so on two cores the three take less than two runs' time.
+    # Their output goes to files (a pipe nobody reads while waiting for another could fill).
     procs = {}
     for name in ("faults_drop", "offload"):
         with open(tmp_path / f"{name}.log", "wb") as log:
@@ -79,7 +81,8 @@ def test_three_lockstep_runs_give_the_same_bytes(
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    proc, nominal_out = nominal_cli_run
+    run, nominal_out = nominal_cli_run
+    proc = run.completed()
     assert proc.returncode == 0, proc.stderr
     for name, p in procs.items():
         log = (tmp_path / f"{name}.log").read_text(errors="replace")

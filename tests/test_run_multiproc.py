@@ -28,15 +28,16 @@ from hil.studies.run import execute
 from shared.bus import BusConfig, zenoh_config
 from shared.names import SERVICES
 from shared.protocol import TOPICS, AcqBuffer, Fix
-from tests.conftest import FakeBus, scenario, service_pids
+from tests.conftest import CliRun, FakeBus, scenario, service_pids
 
 pytestmark = pytest.mark.multiproc
 
 
 def test_hil_run_nominal_pd_reaches_cone_and_stays(
-    nominal_cli_run: tuple[subprocess.CompletedProcess[str], Path], no_orphans: None
+    nominal_cli_run: tuple[CliRun, Path], no_orphans: None
 ) -> None:
-    proc, out = nominal_cli_run  # `hil run nominal --controller pd --out OUT` (conftest.py)
+    run, out = nominal_cli_run  # `hil run nominal --controller pd --out OUT` (conftest.py)
+    proc = run.completed()
     assert proc.returncode == 0, proc.stderr
     assert "cone arrival t_a" in proc.stdout  # the summary table
     m = json.loads((out / "metrics.json").read_text())
