@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from hil.harness.run_record import RECORDED
 from hil.harness.scenario import Scenario, service_config
 from services.acquisition.service import AcquisitionService
 from services.controller.service import ControllerService
@@ -48,8 +49,6 @@ LOCKSTEP_ORDER: tuple[type[Service[Any]], ...] = (
 )
 """Step order within one tick (a topological order of every service's SAME_TICK list)."""
 
-RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
-"""Topics the harness records (the same as :data:`hil.harness.run_record.RECORDED`)."""
 
 
 class _Router:

@@ -15,7 +15,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -201,7 +201,7 @@ class Spawner:
         )
         return proc
 
-    def dead(self, down: Sequence[str] | set[str] = ()) -> list[str]:
+    def dead(self, down: Collection[str] = ()) -> list[str]:
         """``"NAME (exit code N)"`` of each process that has exited, but those in ``down``
         (taken down on purpose)."""
         return [
@@ -210,7 +210,7 @@ class Spawner:
             if p.poll() is not None and name not in down
         ]
 
-    def raise_if_dead(self, when: str, down: Sequence[str] | set[str] = ()) -> None:
+    def raise_if_dead(self, when: str, down: Collection[str] = ()) -> None:
         """Name a process that has exited ``when`` (e.g. "while starting"), with its last log
         lines."""
         dead = self.dead(down)
