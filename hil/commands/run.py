@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from hil.commands import COMMANDS
 
@@ -235,9 +234,9 @@ class _UsageError(Exception):
     """A command line that cannot run; the message follows ``hil run: `` (exit status 2)."""
 
 
-@dataclass(frozen=True)
-class _Plan:
-    """What the command line resolved to, before anything starts."""
+class _Plan(NamedTuple):
+    """What the command line resolved to, before anything starts (a NamedTuple: dataclasses
+    would cost `hil run --help` 6 ms of imports)."""
 
     sc: Scenario
     external: tuple[str, ...]
