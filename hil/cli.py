@@ -49,6 +49,8 @@ class Parser(argparse.ArgumentParser):
                 if word.startswith("-"):
                     flag = word.split("=", 1)[0]
                     close = difflib.get_close_matches(flag, options, n=1, cutoff=0.75)
+                    if close and close[0] == flag:  # right name, wrong place: no "did you mean"
+                        return f" ({flag} is an option of another part of this command: see --help)"
                     if close:
                         hints.append(f"{close[0]} for {flag}")
             return f" (did you mean {', '.join(hints)}?)" if hints else ""

@@ -11,7 +11,7 @@ import pytest
 from hil.cli import build_parser, main
 from hil.commands import COMMANDS
 
-HEAVY = ("numpy", "zenoh", "scipy", "matplotlib", "osqp")
+HEAVY = ("numpy", "zenoh", "scipy", "matplotlib", "osqp", "cryptography", "yaml")
 
 
 def _modules_after(code: str) -> set[str]:
@@ -77,3 +77,13 @@ def test_no_verb_prints_help_and_exits_2(capsys: pytest.CaptureFixture[str]) -> 
     out = capsys.readouterr().out
     for verb in COMMANDS:
         assert verb in out
+
+
+def test_option_types_of_the_verbs_import_nothing_heavy() -> None:
+    """The port, seed and folder checks (hil/commands/common.py) run at parse time: parsing
+    a full `hil run` command line loads none of the run's machinery."""
+    loaded = _modules_after(
+        "from hil.cli import build_parser; build_parser(['run']).parse_args("
+        "['run', 'nominal', '--view', '0', '--seed', '7', '--out', 'x', '--group', 'all'])"
+    )
+    assert not loaded & set(HEAVY), loaded & set(HEAVY)

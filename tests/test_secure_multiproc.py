@@ -425,7 +425,10 @@ def test_hil_run_secure_record_joins_with_the_record_identity(
     assert doc["secure"] is True
     info = json.loads((out / "run.json").read_text())
     assert info["secure"] is True and info["locator"].startswith("tls/")
-    assert Path(info["keys"], "record.pem").is_file() and Path(info["acl"]).is_file()
+    assert Path(info["acl"]).is_file()
+    # The recorder joined with the run's one-run keys, kept apart from OUT and gone with it.
+    assert out not in Path(info["keys"]).parents and not Path(info["keys"]).exists()
+    assert not list(out.rglob("*.key"))
     rec = read_mcap(mcap)
     services = {s["name"]: s for s in doc["services"]}
     for topic in ("thrust", "fix", "buffer"):  # each its publisher's only output

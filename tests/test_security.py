@@ -12,8 +12,16 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from hil.harness.dones import SERVICE_CLASSES
-from hil.trust.keys import KeysError, add_key, cert_common_name, init_keys, require_identity
-from hil.trust.secure import policy_for, prepare, service_specs
+from hil.trust.keys import (
+    ACTING_TOOLS,
+    KeysError,
+    add_key,
+    cert_common_name,
+    init_keys,
+    key_identities,
+    require_identity,
+)
+from hil.trust.secure import policy_for, prepare, run_policy_roles, service_specs
 from shared.bus import BusConfig
 from shared.config import ConfigError, from_mapping
 from shared.names import SERVICES
@@ -103,6 +111,24 @@ def test_only_clock_identities_tick_and_only_the_harness_controls(
         assert tick is (name in CLOCK_IDENTITIES), name
         control = allowed(acl, name, "query", control_key(P, V, "faults"))
         assert control is (name == HARNESS), name
+
+
+def test_acting_tools_get_only_what_their_verb_needs(acl: dict[str, object]) -> None:
+    """`hil fault` joins as `fault`: it may query the fault control key and do nothing else;
+    `hil pub` joins as `pub`, which no receiver takes a put from (acting as a topic's owner
+    takes --identity OWNER)."""
+    assert set(ACTING_TOOLS) == {"pub", "fault"}
+    assert allowed(acl, "fault", "query", control_key(P, V, "faults"))
+    assert not allowed(acl, "pub", "query", control_key(P, V, "faults"))
+    for tool in ACTING_TOOLS:
+        for topic in TOPICS:
+            assert not allowed(acl, tool, "put", key(topic)), (tool, topic)
+        for s in SERVICES:
+            assert not allowed(acl, tool, "put", done_key(P, V, s))
+            assert not allowed(acl, tool, "liveliness_token", f"{P}/{V}/alive/{s}")
+            assert not allowed(acl, tool, "reply", status_key(P, V, s))
+        assert not allowed(acl, tool, "declare_subscriber", f"{P}/{V}/**")
+        assert not allowed(acl, tool, "query", f"{P}/{V}/control/other")
 
 
 def test_tools_read_everything_and_put_nothing(acl: dict[str, object]) -> None:
@@ -196,7 +222,8 @@ def test_a_secure_bus_config_refuses_plain_tcp(tmp_path: Path) -> None:
 def test_init_makes_a_ca_and_one_certificate_per_identity(tmp_path: Path) -> None:
     names = init_keys(tmp_path / "k", ["dvl7"], hosts=["10.0.0.5", "lab-router"])
     d = tmp_path / "k"
-    assert set(all_identities()) | {"dvl7"} == set(names)
+    assert set(key_identities()) | {"dvl7"} == set(names)
+    assert set(all_identities()) | set(ACTING_TOOLS) | {"dvl7"} == set(names)
     ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
     for name in names:
         files = require_identity(d, name)
@@ -239,11 +266,18 @@ def test_add_without_a_ca_and_missing_identity_name_the_file(tmp_path: Path) -> 
 
 def test_prepare_makes_ephemeral_keys_or_checks_an_enrolled_set(tmp_path: Path) -> None:
     specs = service_specs()
+    (tmp_path / "a").mkdir()
     s = prepare(tmp_path / "a", specs, P, V)
-    assert s.ephemeral and (tmp_path / "a" / "keys" / "ca.pem").is_file()
-    acl = json.loads(s.acl.read_text())
-    assert allowed(acl, "plant", "put", key("nav"))
-    assert s.config("plant").cert.endswith("plant.pem") and s.config("plant").acl
+    try:
+        assert s.ephemeral and (s.keys_dir / "ca.pem").is_file()
+        assert tmp_path not in s.keys_dir.parents  # apart from the results
+        assert s.acl == tmp_path / "a" / "acl.json"
+        acl = json.loads(s.acl.read_text())
+        assert allowed(acl, "plant", "put", key("nav"))
+        assert s.config("plant").cert.endswith("plant.pem") and s.config("plant").acl
+    finally:
+        s.close()
+    assert not s.keys_dir.exists()
     enrolled = tmp_path / "enrolled"
     init_keys(enrolled)
     (enrolled / "localizer.key").unlink()
@@ -291,7 +325,7 @@ def test_docs_security_table_is_the_generated_policy() -> None:
     text = (Path(__file__).parents[1] / "docs" / "security.md").read_text(encoding="utf-8")
     begin, end = "<!-- policy-table:begin -->\n", "<!-- policy-table:end -->"
     table = text[text.index(begin) + len(begin) : text.index(end)].strip()
-    assert table == policy_table(run_roles(service_specs())), (
+    assert table == policy_table(run_policy_roles(service_specs())), (
         "docs/security.md is out of date: regenerate the table between the policy-table "
         "markers with shared.security.policy_table"
     )

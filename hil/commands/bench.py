@@ -6,9 +6,9 @@ import argparse
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 from hil.commands import COMMANDS
+from hil.commands.common import nonempty_path
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--quick", action="store_true", help="short runs (smoke test): 10 s, 200 hops")
     p.add_argument(
-        "--out", type=Path, help="folder for the runs' logs (default: runs/bench-<time>)"
+        "--out", type=nonempty_path, help="folder for the runs' logs (default: runs/bench-<time>)"
     )
     p.set_defaults(func=run)
 

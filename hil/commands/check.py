@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, say_identity
 from shared.names import SERVICES
 
 if TYPE_CHECKING:
@@ -95,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         target = resolve_target(args, "check")
+        say_identity("check", target.security, args.identity, "check")
         session = open_session(target)
     except JoinError as exc:
         print(f"hil check: {exc}", file=sys.stderr)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from hil.commands import COMMANDS
+from hil.commands.common import nonempty_path, seed_number
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -28,9 +29,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("scenario", help="a YAML file, or a built-in name: nominal, disturbance")
     p.add_argument(
-        "--out", type=Path, help="output folder (default: runs/compare-<scenario>-<time>)"
+        "--out", type=nonempty_path, help="output folder (default: runs/compare-<scenario>-<time>)"
     )
-    p.add_argument("--seed", type=int, help="random seed for both runs (default: scenario's)")
+    p.add_argument(
+        "--seed", type=seed_number, help="random seed for both runs (default: scenario's)"
+    )
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
     p.add_argument("--quiet", action="store_true", help="no per-run progress lines")
     p.set_defaults(func=run)

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, say_identity
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -72,6 +72,7 @@ def _live(args: argparse.Namespace, fmt: object) -> int:
 
     try:
         target = resolve_target(args, "echo")
+        say_identity("echo", target.security, args.identity, "echo")
         session = open_session(target)
     except JoinError as exc:
         print(f"hil echo: {exc}", file=sys.stderr)

@@ -9,6 +9,10 @@ from pathlib import Path
 from typing import Any
 
 from hil.commands import COMMANDS
+from hil.commands.common import say_identity
+
+DEFAULT_IDENTITY = "fault"
+"""The identity ``hil fault`` acts as in a secure run unless ``--identity`` names another."""
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -23,26 +27,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "`hil fault --run runs/x set buffer drop_p=0.3`; `hil fault --run runs/x clear`."
         ),
     )
-    p.add_argument("--run", type=Path, help="output folder of the running `hil run` (run.json)")
-    p.add_argument("--connect", help="Zenoh locator of the run's router, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--prefix", help="key prefix (default: run.json's, else hil)")
-    p.add_argument("--vehicle", help="vehicle name (default: run.json's, else auv1)")
-    p.add_argument(
-        "--keys",
-        type=Path,
-        metavar="DIR",
-        help="a secure run's key folder (default: the one in OUT/run.json); docs/security.md",
-    )
-    p.add_argument(
-        "--identity",
-        default="harness",
-        metavar="NAME",
-        help="secure run: the identity to act as (default harness: only it may change faults)",
-    )
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
-    p.add_argument("--json", action="store_true", help="print the raw JSON answers")
+    _add_options(p, None)
     ops = p.add_subparsers(dest="fault_op", metavar="OP")
-    ops.add_parser("list", help="impairments and counters of every topic")
+    ls = ops.add_parser("list", help="impairments and counters of every topic")
     s = ops.add_parser("set", help="set the impairment of one topic (replaces what it had)")
     s.add_argument("topic", help="topic name (fix) or key suffix (loc/fix)")
     s.add_argument(
@@ -55,7 +42,47 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     s.add_argument("--add", action="store_true", help="add to the topic's impairments instead")
     c = ops.add_parser("clear", help="remove the impairments of one topic, or of all")
     c.add_argument("topic", nargs="?", help="topic (default: every topic)")
+    for op in (ls, s, c):
+        # The same options after the operation (`hil fault list --run OUT`): SUPPRESS keeps
+        # one given before it, which the sub-command's own default would otherwise replace.
+        _add_options(op, argparse.SUPPRESS)
     p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser, default: object) -> None:
+    """Where the run is, who acts, and how to answer; ``default`` replaces every default
+    (``argparse.SUPPRESS`` on the operations)."""
+    d = (lambda v: v) if default is None else (lambda v: default)
+    p.add_argument(
+        "--run", type=Path, default=d(None), help="output folder of the running `hil run`"
+    )
+    p.add_argument(
+        "--connect",
+        default=d(None),
+        help="Zenoh locator of the run's router, e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument("--prefix", default=d(None), help="key prefix (default: run.json's, else hil)")
+    p.add_argument(
+        "--vehicle", default=d(None), help="vehicle name (default: run.json's, else auv1)"
+    )
+    p.add_argument(
+        "--keys",
+        type=Path,
+        default=d(None),
+        metavar="DIR",
+        help="a secure run's key folder (default: the one in OUT/run.json); docs/security.md",
+    )
+    p.add_argument(
+        "--identity",
+        default=d(None),
+        metavar="NAME",
+        help=f"secure run: the identity to act as (default {DEFAULT_IDENTITY}: the tool's own, "
+        "which may change impairments and nothing else)",
+    )
+    p.add_argument(
+        "--timeout", type=float, default=d(2.0), help="seconds to wait for answers (default 2)"
+    )
+    p.add_argument("--json", action="store_true", default=d(False), help="print the raw JSON")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
             req["add"] = bool(args.add)
         locator, prefix, vehicle = locate(args.run, args.connect)
         info = read_run_json(args.run) if args.run is not None else {}
-        security = target_security(info, args.keys, args.identity)
+        security = target_security(info, args.keys, args.identity or DEFAULT_IDENTITY)
+        who = say_identity("fault", security, args.identity, DEFAULT_IDENTITY)
         replies = request(
             as_tls(locator) if security is not None else locator,
             args.prefix or prefix or "hil",
@@ -97,10 +125,10 @@ def run(args: argparse.Namespace) -> int:
         return 0 if replies else 1
     text, code = render(op, replies)
     print(text)
-    if not replies and security is not None and args.identity != "harness":
+    if not replies and who not in (None, DEFAULT_IDENTITY, "harness"):
         print(
-            f"hil fault: a secure run answers control/* only to the harness identity, not "
-            f"{args.identity!r} (docs/security.md)",
+            f"hil fault: a secure run answers control/faults only to the {DEFAULT_IDENTITY!r} "
+            f"and 'harness' identities, not {who!r} (docs/security.md)",
             file=sys.stderr,
         )
     return code

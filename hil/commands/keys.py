@@ -18,8 +18,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "Make and extend the key folder of secure runs (hil run --secure --keys DIR): a "
             "certificate authority (ca.pem, ca.key) and NAME.pem + NAME.key for every service, "
             "the harness, the tools and each enrolled device, plus acl.json, the access-control "
-            "policy generated from the topic table. Keep ca.key off the devices; give a device "
-            "ca.pem, its own NAME.pem and NAME.key (docs/security.md)."
+            "policy generated from the topic table. The folder is made 0700 and every key 0600. "
+            "Keep ca.key off the devices; give a device ca.pem, its own NAME.pem and NAME.key "
+            "(docs/security.md)."
         ),
     )
     ops = p.add_subparsers(dest="keys_op", metavar="OP")
@@ -30,6 +31,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     _common(i)
     i.add_argument("--force", action="store_true", help="replace an existing CA")
+    i.add_argument(
+        "--no-clock",
+        dest="clock_master",
+        action="store_false",
+        help="do not enrol the realtime clock master (clock.pem/clock.key): only a deployment "
+        "that runs `python -m services.clock` (compose.yaml) needs it; `hil run` is its own clock",
+    )
     a = ops.add_parser("add", help="enrol one more identity (a device) with the folder's CA")
     a.add_argument("name", help="identity name: the certificate's common name")
     a.add_argument("--keys", type=Path, required=True, metavar="DIR", help="the key folder")
@@ -81,7 +89,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         if op == "init":
-            names = init_keys(args.dir, args.name, args.host, args.days, args.force)
+            names = init_keys(
+                args.dir, args.name, args.host, args.days, args.force,
+                clock_master=args.clock_master,
+            )  # fmt: skip
             _write_policies(args.dir, args.prefix, args.vehicle)
             print(f"hil keys: CA and {len(names)} identities in {args.dir}: {', '.join(names)}")
             print(

@@ -10,7 +10,7 @@ import threading
 import time
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, say_identity
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -39,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.observe.monitor import Monitor, render
 
     try:
-        target = resolve_target(args)
+        target = resolve_target(args, "monitor")
+        say_identity("monitor", target.security, args.identity, "monitor")
         session = open_session(target)
     except JoinError as exc:
         print(f"hil monitor: {exc}", file=sys.stderr)

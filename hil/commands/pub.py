@@ -7,9 +7,14 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, say_identity
+
+DEFAULT_IDENTITY = "pub"
+"""The identity ``hil pub`` joins a secure run as unless ``--identity`` names another: its own,
+which is no topic's publisher, so that acting as a service is always an explicit choice."""
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -22,7 +27,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "FIELD=VALUE, every other field its default; seq counts up from 0 and t_s is the "
             "time since the first message unless given. Once, or --count N times at --rate HZ "
             "(until Ctrl-C with --rate alone). The message is checked as a receiver would "
-            "check it before anything is sent. Example: hil pub thrust tau_surge_n=20 --rate 20"
+            "check it before anything is sent. Example: hil pub thrust tau_surge_n=20 --rate 20. "
+            "A secure run takes a topic only from its publisher: hil pub joins as its own "
+            "identity (pub), whose puts the run drops, unless --identity OWNER says to act as "
+            "the owner (docs/security.md)"
         ),
     )
     p.add_argument("key", help="topic name or key suffix")
@@ -49,9 +57,13 @@ def run(args: argparse.Namespace) -> int:
     count = args.count if args.count is not None else (None if args.rate else 1)
     try:
         build_message(topic, args.fields, 0, 0.0)  # refuse a bad message before joining
-        # A secure run lets only the topic's own publisher put it: by default pub joins with
-        # that identity's certificate from the run's keys (--identity picks another).
-        target = resolve_target(args, topic.publisher)
+        # A secure run lets only the topic's own publisher put it, and acting as that service
+        # must be asked for: by default pub joins as its own identity (--identity OWNER).
+        target = resolve_target(args, DEFAULT_IDENTITY)
+        who = say_identity("pub", target.security, args.identity, DEFAULT_IDENTITY)
+        if who is not None and target.security is not None:
+            _warn_if_dropped(target.security.acl, who, topic.key(target.prefix, target.vehicle),
+                             topic.publisher)  # fmt: skip
         session = open_session(target)
     except ValueError as exc:
         print(f"hil pub: {exc}", file=sys.stderr)
@@ -83,3 +95,25 @@ def run(args: argparse.Namespace) -> int:
         session.close()
     print(f"hil pub: {n} {topic.message.__name__} on {key}", file=sys.stderr)
     return 0
+
+
+def _warn_if_dropped(acl_path: str, who: str, key: str, owner: str) -> None:
+    """Say so when the run's policy (``acl_path``; empty: none known) takes no put of ``key``
+    from ``who``: the messages will go out and be dropped by every receiver."""
+    if not acl_path:
+        return
+    import json
+
+    from shared.security import allowed
+
+    try:
+        acl = json.loads(Path(acl_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return  # the session reports a policy it cannot read
+    if not allowed(acl, who, "put", key):
+        print(
+            f"hil pub: the run drops puts on {key} from {who!r}: only {owner!r} may put them "
+            f"(--identity {owner} to act as it)",
+            file=sys.stderr,
+            flush=True,
+        )

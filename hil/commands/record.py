@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, say_identity
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         target = resolve_target(args, "record")
+        say_identity("record", target.security, args.identity, "record")
     except JoinError as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return 2

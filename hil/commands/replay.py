@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.commands import COMMANDS
+from hil.commands.common import nonempty_path
 from shared.names import SERVICES
 
 
@@ -24,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("file", type=Path, help="an MCAP file from `hil run --record`")
     p.add_argument("--replace", required=True, choices=SERVICES, help="the service to play")
-    p.add_argument("--out", type=Path, help="output folder (default: runs/replay-<time>)")
+    p.add_argument("--out", type=nonempty_path, help="output folder (default: runs/replay-<time>)")
     p.add_argument("--scenario", help="scenario to run (default: the one in the recording)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="default: the recording's")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the recording's)")

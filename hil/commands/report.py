@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from hil.commands import COMMANDS
+from hil.commands.common import nonempty_path
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -22,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         ),
     )
     p.add_argument("file", type=Path, help="the .mcap recording")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=nonempty_path, required=True, help="output folder")
     p.add_argument(
         "--scenario",
         help="scenario to evaluate with (metric windows, disturbance, optics): a YAML file or "

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 from hil.commands import COMMANDS
+from hil.commands.common import nonempty_path, port_number, seed_number
 
 if TYPE_CHECKING:  # the scenario module is imported only once the run starts
     from hil.harness.scenario import Scenario
@@ -48,9 +49,11 @@ def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
         "--external is given, since an outside device keeps its own time). The run's first "
         "line says which clock it uses and why",
     )
-    p.add_argument("--seed", type=int, help="random seed (default: scenario's)")
+    p.add_argument("--seed", type=seed_number, help="random seed, 0..2**64-1 (default: scenario's)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
-    p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
+    p.add_argument(
+        "--out", type=nonempty_path, help="output folder (default: runs/<scenario>-<time>)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -66,7 +69,7 @@ def _add_device_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait", type=float, metavar="S", help="with --external: give up after S s (default: wait)"
     )
-    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message")
+    p.add_argument("--record", type=nonempty_path, metavar="FILE.mcap", help="record every message")
     p.add_argument(
         "--shadow",
         action="store_true",
@@ -100,7 +103,7 @@ def _add_network_arguments(p: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="DIR",
         help="--secure with an enrolled key folder (`hil keys init DIR`); default: a fresh "
-        "set in OUT/keys/",
+        "set for this run only, in a private folder outside --out, removed when the run ends",
     )
 
 
@@ -109,7 +112,7 @@ def _add_view_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--view",
         nargs="?",
-        type=int,
+        type=port_number,
         const=8765,
         metavar="PORT",
         help="serve the run live to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; "
@@ -212,6 +215,10 @@ def _unwritable(folder: Path) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # A shell starts a background job (`hil run ... &` in a script) with SIGINT ignored, and
+    # Python then keeps it ignored: Ctrl-C (or `kill -INT`) would not stop the run. Ctrl-C
+    # ends it as it does a foreground one: every service stopped, metrics marked cut short.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     problem = precheck(args)
     if problem:
         print(f"hil run: {problem}", file=sys.stderr)
@@ -301,6 +308,14 @@ def _groups(args: argparse.Namespace) -> tuple[tuple[str, ...], ...] | None:
     if not args.group:
         return None
     from hil.harness.scenario import normalize_groups
+    from shared.names import SERVICES
+
+    for g in args.group:
+        if any(not n.strip() for n in g.split(",")):
+            raise _UsageError(
+                f"--group {g!r}: an empty service name; give NAME,NAME[,...] of "
+                f"{', '.join(SERVICES)}, or all"
+            )
 
     try:
         return normalize_groups([g.split(",") for g in args.group])

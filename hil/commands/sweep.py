@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from hil.commands import COMMANDS
+from hil.commands.common import SEED_MAX, nonempty_path, seed_number
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -32,10 +33,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="a swept parameter (repeat for a product grid; the plot's x axis is the first)",
     )
     p.add_argument("--seeds", type=int, default=1, help="seeds per point (default 1)")
-    p.add_argument("--seed0", type=int, help="first seed (default: the scenario's)")
+    p.add_argument("--seed0", type=seed_number, help="first seed (default: the scenario's)")
     p.add_argument("--controller", default="pd", help="pd, mpc or pd,mpc (default pd)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: scenario's)")
-    p.add_argument("--out", type=Path, help="output folder (default runs/sweep-<time>)")
+    p.add_argument("--out", type=nonempty_path, help="output folder (default runs/sweep-<time>)")
     p.add_argument(
         "--jobs",
         type=int,
@@ -72,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
         if args.seeds < 1 or args.jobs < 1:
             raise ValueError("--seeds and --jobs must be >= 1")
         seed0 = base.seed if args.seed0 is None else args.seed0
+        if seed0 + args.seeds - 1 > SEED_MAX:
+            raise ValueError(
+                f"--seed0 {seed0} with --seeds {args.seeds} goes beyond the largest seed, "
+                f"{SEED_MAX} (2**64 - 1)"
+            )
         metrics = [m.strip() for m in (args.metrics or ",".join(DEFAULT_METRICS)).split(",")]
         metrics = [m for m in metrics if m]
         out = args.out or Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -80,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         if args.group:
             from hil.harness.scenario import normalize_groups
 
+            if any(not n.strip() for g in args.group for n in g.split(",")):
+                raise ValueError("--group: an empty service name (give NAME,NAME[,...] or all)")
             normalize_groups([g.split(",") for g in args.group])  # refuse bad names now
             for g in args.group:
                 run_args += ["--group", g]

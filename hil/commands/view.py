@@ -9,7 +9,7 @@ import threading
 import time
 
 from hil.commands import COMMANDS
-from hil.commands.common import add_target_args
+from hil.commands.common import add_target_args, port_number, say_identity
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -25,7 +25,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         ),
     )
     add_target_args(p)
-    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0: free)")
+    p.add_argument(
+        "--port", type=port_number, default=8765, help="WebSocket port (default 8765; 0: free)"
+    )
     p.add_argument(
         "--host", default="127.0.0.1", help="where to listen (default 127.0.0.1: this machine)"
     )
@@ -38,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.observe.foxglove.live import LiveView, builder_for_run_dir
 
     try:
-        target = resolve_target(args)
+        target = resolve_target(args, "monitor")  # a read-only tool identity
+        say_identity("view", target.security, args.identity, "monitor")
         open_session(target).close()  # says clearly when nothing answers there
     except JoinError as exc:
         print(f"hil view: {exc}", file=sys.stderr)

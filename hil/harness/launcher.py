@@ -237,6 +237,8 @@ class Launcher:
                     self.router.close()
                 except Exception as exc:  # closing must never mask the run's own error
                     log.warning("closing the router session failed: %s", exc)
+            if self.secure is not None:
+                self.secure.close()  # an ephemeral set's private keys end with the run
         messages, bad = self.collector.messages()
         return RunRecord(
             messages=messages,

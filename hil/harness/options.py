@@ -46,8 +46,13 @@ class RunOptions:
 
 
 def parse_external(text: str | None) -> tuple[str, ...]:
-    """``acquisition,modem`` -> ("acquisition", "modem"); raises ValueError on unknown names."""
-    names = tuple(n.strip() for n in (text or "").split(",") if n.strip())
+    """``acquisition,modem`` -> ("acquisition", "modem"); raises ValueError on unknown or
+    empty names (``,`` or ``a,,b``: a list built from an unset variable, not a choice)."""
+    if text is None:
+        return ()
+    names = tuple(n.strip() for n in text.split(","))
+    if not all(names):
+        raise ValueError(f"{text!r} has an empty service name; one of {', '.join(SERVICES)}")
     unknown = [n for n in names if n not in SERVICES]
     if unknown:
         raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(SERVICES)}")

@@ -40,6 +40,12 @@ class Router:
             self.bus = Bus(cfg, "harness")
         except zenoh.ZError as exc:  # e.g. --listen on an address in use or not this host's
             first = str(exc).split(" at /")[0]
+            if cfg.security is not None:  # zenoh names no file: say which one is wrong
+                from hil.trust.keys import pair_problem
+
+                sec = cfg.security
+                cause = pair_problem(sec.cert, sec.key, sec.ca)
+                first = f"{cause} (TLS: {first})" if cause else first
             where = ", ".join(cfg.listen)
             raise RunError(f"cannot open the run's router on {where}: {first}") from None
         all_locs = session_locators(self.bus.session)

@@ -26,7 +26,6 @@ from shared.protocol import HEADER, MAGIC, TOPICS, DecodeError, Done, decode
 log = logging.getLogger(__name__)
 
 
-
 class HarnessGuard:
     """Plausibility state of one run's launcher (sequence windows) and its refusal counts."""
 

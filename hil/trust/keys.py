@@ -6,8 +6,12 @@ certificate signed by the run's CA, and the access-control policy
 name (``plant``, ``harness``, ``monitor``, a device's own name). A key folder holds
 
 * ``ca.pem`` (the CA certificate, given to every session) and ``ca.key`` (the CA's private key,
-  needed only to enrol more identities: keep it off the devices);
+  needed only to enrol more identities: keep it off the devices; an ephemeral set, made for one
+  run, has none: its CA key lives only in memory while the set is made);
 * ``NAME.pem`` and ``NAME.key`` per identity.
+
+The folder is made 0700 and every private key 0600, whatever the umask and whatever mode a file
+being replaced had (the modes are set explicitly).
 
 Keys are ECDSA P-256 (fast to make: an ephemeral set for one run takes well under a second).
 Every certificate carries the subjectAltNames ``localhost`` and ``127.0.0.1`` (each session
@@ -20,20 +24,47 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import stat
+import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.types import PublicKeyTypes
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from shared.security import IDENTITY_RE, all_identities
+from shared.names import SERVICES
+from shared.security import CLOCK_MASTER, IDENTITY_RE, all_identities
 
 LOOPBACK_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1")
 CA_NAME = "hil-ca"
 DEFAULT_DAYS = 365
+FOLDER_MODE = 0o700
+KEY_MODE = 0o600
+CERT_MODE = 0o644
+
+ACTING_TOOLS: tuple[str, ...] = ("pub", "fault")
+"""Identities of the tools that act on a run rather than only read it (``hil pub``, ``hil
+fault``): each joins as its own, with only the rights that tool needs
+(:func:`hil.trust.secure.run_policy_roles`), so that no tool acts as a service or as the
+harness unless ``--identity NAME`` says so."""
+
+
+def key_identities(
+    services: Sequence[str] = SERVICES, clock_master: bool = True
+) -> tuple[str, ...]:
+    """The identities a key folder holds: :func:`shared.security.all_identities` and the
+    acting tools; without ``clock_master`` no ``clock`` identity (unless a service is so named):
+    only a deployment that runs the realtime clock master (``python -m services.clock``,
+    compose.yaml) needs it, ``hil run``'s harness is its own clock."""
+    names = [
+        n for n in all_identities(services) if clock_master or n != CLOCK_MASTER or n in services
+    ]
+    return tuple(dict.fromkeys((*names, *ACTING_TOOLS)))
 
 
 class KeysError(RuntimeError):
@@ -64,13 +95,52 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
         serialization.NoEncryption(),
     )
     # Created 0600 from the start: a private key is never readable by others, not even briefly.
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, KEY_MODE)
     with os.fdopen(fd, "wb") as f:
+        # os.open's mode applies only to a new file: one being replaced keeps its own mode.
+        os.fchmod(f.fileno(), KEY_MODE)
         f.write(data)
+
+
+def _key_folder(path: Path) -> None:
+    """Create ``path`` if needed and make it 0700 (mkdir's mode is cut by the umask and leaves
+    an existing folder's mode alone, so the mode is set explicitly)."""
+    path.mkdir(parents=True, exist_ok=True)
+    os.chmod(path, FOLDER_MODE)
+
+
+def private_folder() -> Path:
+    """A new, empty 0700 folder for a run's ephemeral keys, away from the run's results.
+
+    Under ``$XDG_RUNTIME_DIR`` (a per-user tmpfs, emptied at logout) when it is a folder of
+    this user that others cannot enter, else in the system's temporary folder. The caller
+    removes it (:class:`hil.trust.secure.SecureSet`)."""
+    base = os.environ.get("XDG_RUNTIME_DIR", "")
+    parent: str | None = None
+    if base:
+        try:
+            st = os.stat(base)
+        except OSError:
+            st = None
+        if (
+            st is not None
+            and stat.S_ISDIR(st.st_mode)
+            and st.st_uid == os.getuid()
+            and not st.st_mode & 0o077
+        ):
+            parent = base
+    try:
+        path = Path(tempfile.mkdtemp(prefix="hil-keys-", dir=parent))
+    except OSError as exc:
+        raise KeysError(f"cannot create a private key folder: {exc}") from None
+    os.chmod(path, FOLDER_MODE)  # mkdtemp's 0700 already; said here, not assumed
+    return path
 
 
 def _write_cert(path: Path, cert: x509.Certificate) -> None:
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    # Public, but nobody else may replace it (whatever the umask): 0644.
+    os.chmod(path, CERT_MODE)
 
 
 def _san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
@@ -173,13 +243,27 @@ def init_keys(
     hosts: Sequence[str] = (),
     days: int = DEFAULT_DAYS,
     force: bool = False,
+    *,
+    clock_master: bool = True,
+    keep_ca_key: bool = True,
 ) -> list[str]:
-    """Make a CA and a certificate for every identity of :func:`all_identities` plus ``names``
+    """Make a CA and a certificate for every identity of :func:`key_identities` plus ``names``
     in ``keys_dir``; returns the identity names. Refuses a folder that already holds a CA
-    unless ``force`` (a new CA invalidates every certificate enrolled before)."""
-    wanted = [check_name(n) for n in dict.fromkeys((*all_identities(), *names))]
+    unless ``force`` (a new CA invalidates every certificate enrolled before).
+
+    Parameters
+    ----------
+    clock_master : bool
+        Also enrol the realtime clock master (``clock``).
+    keep_ca_key : bool
+        Write ``ca.key`` (needed to enrol more identities later). Without it the CA's private
+        key exists only in this call's memory: an ephemeral set that nobody can extend.
+    """
+    wanted = [
+        check_name(n) for n in dict.fromkeys((*key_identities(clock_master=clock_master), *names))
+    ]
     try:
-        keys_dir.mkdir(parents=True, exist_ok=True)
+        _key_folder(keys_dir)
     except OSError as exc:
         raise KeysError(f"cannot create the key folder {keys_dir}: {exc}") from None
     ca_pem = keys_dir / "ca.pem"
@@ -191,7 +275,10 @@ def init_keys(
         )
     ca_key, ca_cert = _make_ca(days)
     try:
-        _write_key(keys_dir / "ca.key", ca_key)
+        if keep_ca_key:
+            _write_key(keys_dir / "ca.key", ca_key)
+        else:  # a CA key left from an earlier set in this folder is not this set's
+            (keys_dir / "ca.key").unlink(missing_ok=True)
         _write_cert(ca_pem, ca_cert)
         for name in wanted:
             key, cert = _issue(ca_key, ca_cert, name, hosts, days)
@@ -248,3 +335,50 @@ def cert_common_name(path: Path) -> str:
     cert = x509.load_pem_x509_certificate(path.read_bytes())
     attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
     return str(attrs[0].value) if attrs else ""
+
+
+def _public_der(key: PublicKeyTypes) -> bytes:
+    return key.public_bytes(
+        serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+
+
+def pair_problem(
+    cert: str | os.PathLike[str], key: str | os.PathLike[str], ca: str | os.PathLike[str] | None
+) -> str | None:
+    """What keeps ``cert`` and ``key`` (and ``ca``, when given) from working as one TLS
+    identity, in words, or None when they do: a file that cannot be read or is no PEM
+    certificate or key, a private key that is not the certificate's, a certificate that
+    ``ca`` did not sign. Zenoh only says that it cannot create the TLS listener."""
+    cert_p, key_p = Path(cert), Path(key)
+    try:
+        private = serialization.load_pem_private_key(key_p.read_bytes(), password=None)
+    except OSError as exc:
+        return f"cannot read the private key {key_p}: {exc.strerror or exc}"
+    except (ValueError, TypeError) as exc:  # not PEM, or encrypted
+        return f"{key_p} is not a readable PEM private key ({exc})"
+    try:
+        certificate = x509.load_pem_x509_certificate(cert_p.read_bytes())
+    except OSError as exc:
+        return f"cannot read the certificate {cert_p}: {exc.strerror or exc}"
+    except ValueError as exc:
+        return f"{cert_p} is not a PEM certificate ({exc})"
+    if _public_der(private.public_key()) != _public_der(certificate.public_key()):
+        return (
+            f"certificate/key mismatch: {key_p} is not the private key of {cert_p} (the "
+            "certificate was issued for another key; copy the pair from the same folder)"
+        )
+    if ca is None:
+        return None
+    ca_p = Path(ca)
+    try:
+        ca_cert = x509.load_pem_x509_certificate(ca_p.read_bytes())
+    except OSError as exc:
+        return f"cannot read the CA certificate {ca_p}: {exc.strerror or exc}"
+    except ValueError as exc:
+        return f"{ca_p} is not a PEM certificate ({exc})"
+    try:
+        certificate.verify_directly_issued_by(ca_cert)
+    except (ValueError, TypeError, InvalidSignature):
+        return f"{cert_p} is not signed by the CA in {ca_p} (a certificate of another key set)"
+    return None
