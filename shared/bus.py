@@ -74,14 +74,32 @@ class BusConfig:
 
 
 ZENOH_RUNTIME_DEFAULT = (
-    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (worker_threads: 1), "
     "acc: (handover: app), net: (handover: app))"
 )
-"""Zenoh's async runtimes folded onto one worker thread (``ZENOH_RUNTIME``, read when the
-process opens its first session). Zenoh's default spreads one received message over several
-threads (two rx workers waking each other, an accept runtime); each wake-up costs tens of us
-of CPU on the small VMs this runs on, and one thread cut the CPU a received message costs
-from ~130 to ~75 us (docs/performance.md). Set ``ZENOH_RUNTIME`` to override."""
+"""Zenoh's async runtimes (``ZENOH_RUNTIME``, read when the process opens its first session):
+receiving folded onto one worker thread, sending on a thread of its own.
+
+Receiving on one thread: Zenoh's default spreads one received message over several threads
+(two rx workers waking each other, an accept runtime); each wake-up costs tens of us of CPU on
+the small VMs this runs on, and one thread cut the CPU a received message costs from ~130 to
+~75 us (docs/performance.md). Every subscription's callbacks run on that thread in turn.
+
+Sending apart: a put with ``CongestionControl.BLOCK`` waits while its link's send queue (a few
+64 KB batches) is full, and only the tx task empties it. With the tx task on the receive
+thread too, a put made in a callback (every lockstep step), or a message the router forwards
+(it does so on its receive thread), waited for the thread it was holding: once a callback had
+put ~64 KB, its next put blocked 5 s, then Zenoh closed the link and the data was lost (a 1 MiB
+OpticalFrames never reached the ship modem); a one-thread router lost every message over
+~64 KB it forwarded (100 KB, 1 MiB) while 20 KB and 60 KB got through (docs/performance.md,
+"Large messages"). Set ``ZENOH_RUNTIME`` to override (the environment wins); an override that
+hands ``tx`` over to the thread that runs the callbacks brings that back."""
+
+
+def use_zenoh_runtime() -> None:
+    """Select :data:`ZENOH_RUNTIME_DEFAULT` unless the environment names a runtime. Only
+    effective before this process's first session; inherited by the processes it starts."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -126,15 +144,23 @@ def secure_zenoh_config(c: zenoh.Config, sec: SecurityConfig) -> None:
 
 
 MAX_MESSAGE_BYTES = 2 << 20
-"""Largest message a session takes in (``transport/link/rx/max_message_size``; Zenoh's
-default is 1 GiB). The largest message of the protocol is a 1 MiB DataChunk; a buffer is
-8-16 kB. A bigger put is dropped by the receiving link (scripts/measure_payload_limit.py)
-instead of holding it while a 50 MB message is reassembled."""
+"""Largest message (payload) a session takes in. The largest message of the protocol is a
+1 MiB DataChunk; a buffer is 8-16 kB. A bigger put is dropped by the receiving link
+(scripts/measure_payload_limit.py) instead of holding it while a 50 MB message is
+reassembled."""
+
+ZENOH_HEADER_ROOM_BYTES = 64 << 10
+"""What the receive limit allows above :data:`MAX_MESSAGE_BYTES` for Zenoh's own message
+header (key expression, encoding, attachment): the limit counts the whole Zenoh message, so
+at exactly 2 MiB a 2 MiB payload was dropped (2 097 000 bytes got through)."""
+
+LINK_MAX_MESSAGE_BYTES = MAX_MESSAGE_BYTES + ZENOH_HEADER_ROOM_BYTES
+"""``transport/link/rx/max_message_size`` of every session (Zenoh's default is 1 GiB)."""
 
 
 def apply_limits(c: zenoh.Config) -> None:
     """Limits against a hostile or broken peer: the largest message taken in."""
-    c.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    c.insert_json5("transport/link/rx/max_message_size", str(LINK_MAX_MESSAGE_BYTES))
 
 
 def session_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:
@@ -244,9 +270,7 @@ class Bus:
         self.name = name
         self.counters = Counters()
         self.inbox: Inbox = queue.SimpleQueue()
-        # Only effective before this process's first session; inherited by the services the
-        # launcher starts. The environment wins.
-        os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
+        use_zenoh_runtime()  # before the process's first session; the environment wins
         self._own_session = session is None
         self.session = zenoh.open(zenoh_config(cfg)) if session is None else session
         self._publishers: dict[str, TopicPublisher] = {}
@@ -310,11 +334,13 @@ class Bus:
     def subscribe_direct(self, key: str, tag: str, handler: Callable[[str, bytes], None]) -> None:
         """Call ``handler(tag, payload)`` on Zenoh's receive thread for every sample on ``key``.
 
-        This is how a service reads: with Zenoh's runtime on one thread (``ZENOH_RUNTIME``),
+        This is how a service reads: with Zenoh's receiving on one thread (``ZENOH_RUNTIME``),
         every subscription's samples arrive on that thread in turn, so the handler runs the
         service without another thread to wake (one wake-up per message instead of three:
         ~40 us of CPU each here, docs/performance.md). While the handler runs, this session
         receives nothing else; it must catch its own exceptions (Zenoh would print and drop).
+        What it publishes, of any size, is sent by Zenoh's tx thread meanwhile
+        (:data:`ZENOH_RUNTIME_DEFAULT`): a put waits only while the link's queue is full.
         """
 
         def on_sample(sample: zenoh.Sample) -> None:

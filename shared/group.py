@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from shared.bus import Bus, BusConfig, TopicPublisher, zenoh_config
+from shared.bus import Bus, BusConfig, TopicPublisher, use_zenoh_runtime, zenoh_config
 from shared.config import ConfigError, from_mapping, load_yaml
 from shared.protocol import TOPICS, Topic, done_key
 from shared.runtime import RuntimeConfig, Service
@@ -185,6 +185,7 @@ class Group:
         keys = member_keys(classes, cfg.prefix, cfg.vehicle)
         self.links = LocalLinks(k for v in keys.values() for k in v["put"])
         self.lock = GroupLock(self.links)
+        use_zenoh_runtime()  # as Bus does: the group's session is the process's first
         self.session = zenoh.open(zenoh_config(cfg))
 
     @staticmethod

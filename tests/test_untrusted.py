@@ -227,11 +227,13 @@ def test_one_oversized_put_does_not_jam_the_run(
 
 
 def test_receive_limit_is_in_every_session_config() -> None:
-    from shared.bus import MAX_MESSAGE_BYTES
+    from shared.bus import LINK_MAX_MESSAGE_BYTES, MAX_MESSAGE_BYTES
 
+    # the link's limit counts Zenoh's own header too: a little room above the payload limit
+    assert MAX_MESSAGE_BYTES < LINK_MAX_MESSAGE_BYTES <= MAX_MESSAGE_BYTES + (64 << 10)
     for mode in ("router", "peer", "client"):
         c = zenoh_config(BusConfig(mode=mode))  # type: ignore[arg-type]
-        assert int(c.get_json("transport/link/rx/max_message_size")) == MAX_MESSAGE_BYTES
+        assert int(c.get_json("transport/link/rx/max_message_size")) == LINK_MAX_MESSAGE_BYTES
 
 
 def _rss_kb(pid: int) -> int:
