@@ -13,6 +13,7 @@ import signal
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -66,7 +67,14 @@ def test_plant_killed_from_outside_is_restarted_and_the_run_completes(
     assert events == [("plant", "down"), ("plant", "restarted")]
     doc, series = metrics_document(sc, rec)
     assert doc["complete"] is True
-    # It resumed where the vehicle was, not at the start pose: no jump in the AUV's track.
-    step = abs(series["auv_x_m"][1:] - series["auv_x_m"][:-1]).max()
+    # It resumed where the vehicle was, not at the start pose: no jump in the AUV's track
+    # (over the rows with a state: those of the gap while it was down are NaN).
+    x = series["auv_x_m"][series["gap"] < 0.5]
+    step = abs(x[1:] - x[:-1]).max()
     assert step < 0.2, step
+    # The periods it was down are rows of a named gap, not missing rows (issue 20, item 8).
+    assert np.allclose(np.diff(series.t), sc.dt_s)
+    (gap,) = doc["gaps"]
+    assert gap["service"] == "plant" and gap["rows"] == series["gap"].sum() >= 1
+    assert "plant down" in gap["reason"] and "restarted at" in gap["reason"]
     assert rec.statuses["plant"]["pid"] != killed[0]

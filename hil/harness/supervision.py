@@ -128,7 +128,9 @@ class Supervision:
         if not self.spawner.is_running(name):
             log.warning("cannot kill %s at t = %.2f s: not a running child", name, t_s)
             return
-        # Its last counters: the successor continues its sequence numbers from them.
+        # Its last counters: the successor continues its sequence numbers from them. The
+        # answer is checked (hil/harness/status.py), so a ``faults`` row's ``last_seq`` that
+        # :meth:`_rejoin_runtime` reads is an int when it is there at all.
         last = query_status(self.router.bus.session, self.opts.prefix, self.opts.vehicle, name, 1.0)
         self.retired.setdefault(name, []).extend(last[:1])
         self.spawner.kill(name)

@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 from hil.harness.join import Target
+from hil.harness.status import MAX_TEXT, check_status
 from hil.observe.wire import header_seq, header_time_s, message_class_for, split_key
 from shared.bus import query_json
 from shared.names import SERVICES
@@ -140,11 +141,16 @@ class Monitor:
     def check_epochs(self, timeout_s: float = 0.3) -> None:
         """Ask every service for its time (status ``t_now_s``) and its clock."""
         t_sent = time.monotonic()
-        for st in query_json(self.session, f"{self.target.base}/status/*", timeout_s):
-            name = str(st.get("name", "?"))
+        for reply in query_json(self.session, f"{self.target.base}/status/*", timeout_s):
+            # The wildcard's answers name themselves; any answer is checked like the
+            # launcher's (hil/harness/status.py): a t_now_s of NaN, a bool or a string
+            # would make every key of that service look stale, or crash the table.
+            who = reply.get("name")
+            name = who if isinstance(who, str) and len(who) <= MAX_TEXT else "?"
+            st, _refused = check_status(name, reply)
             self.clocks[name] = str(st.get("clock", ""))
             t_now = st.get("t_now_s")
-            if isinstance(t_now, int | float):
+            if t_now is not None:
                 # The answer left the service between t_sent and now: take the middle.
                 self.epochs[name] = (t_sent + time.monotonic()) / 2 - float(t_now)
 

@@ -21,6 +21,12 @@ from hil.harness.scenario import Scenario
 from hil.results import metrics
 from hil.results.figures import plot_runs
 from hil.results.series import Series, build_series, localization_rmse, write_series_csv
+from hil.results.status_check import (
+    CheckedStatuses,
+    check_statuses,
+    refusal_counts,
+    refusal_metrics,
+)
 from shared.faults import aggregate_fault_counts, link_outage_s
 from shared.names import SERVICES
 
@@ -45,43 +51,63 @@ METRIC_KEYS = (
 
 
 def compute_metrics(sc: Scenario, series: Series, messages: dict[str, list[Any]]) -> dict[str, Any]:
-    """The Section IV metrics (t_a, t_b, restore, RMSE, time in cone, bits, localisation)."""
+    """The Section IV metrics (t_a, t_b, restore, RMSE, time in cone, bits, localisation).
+
+    On a series with gap rows (no AUV state: :attr:`Series.gaps`) the metrics of the AUV's
+    state leave those rows out: the RMSE is over the rows with a state, t_a, t_b and the
+    restore time are found among them, and a gap's time counts neither in nor out of the cone
+    (docs/results.md, "Gaps"). The bits are the modem's, which ran on.
+    """
     t = series.t
+    known = series.known()
     in_cone = series["in_cone"] > 0.5
-    m = sc.metrics
-    rm = metrics.tracking_rmse(
-        t,
-        np.column_stack([series["ship_x_m"], series["ship_y_m"], series["ship_heading_rad"]]),
-        np.column_stack([series["auv_x_m"], series["auv_y_m"], series["auv_psi_rad"]]),
-        t_from_s=m.rmse_from_s,
-        t_to_s=m.rmse_to_s,
-    )
-    dist_t = sc.disturbance_t_s
     link_up = series["link_up"] > 0.5
+    kt, kin = (t, in_cone) if known is None else (t[known], in_cone[known])
+    m = sc.metrics
+    ship = np.column_stack([series["ship_x_m"], series["ship_y_m"], series["ship_heading_rad"]])
+    auv = np.column_stack([series["auv_x_m"], series["auv_y_m"], series["auv_psi_rad"]])
+    if known is not None:
+        ship, auv = ship[known], auv[known]
+    rm = metrics.tracking_rmse(kt, ship, auv, t_from_s=m.rmse_from_s, t_to_s=m.rmse_to_s)
+    dist_t = sc.disturbance_t_s
     bits = float(series["bits_delivered"][-1]) if len(t) else 0.0
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     return {
-        "t_a_s": metrics.cone_arrival_time(t, in_cone),
-        "t_b_s": metrics.established_time(t, in_cone),
-        "restore_s": None if dist_t is None else metrics.restore_time(t, in_cone, dist_t),
+        "t_a_s": metrics.cone_arrival_time(kt, kin),
+        "t_b_s": metrics.established_time(kt, kin),
+        "restore_s": None if dist_t is None else metrics.restore_time(kt, kin, dist_t),
         "rmse_x_m": rm["x"],
         "rmse_y_m": rm["y"],
         "rmse_theta_rad": rm["theta"],
-        "time_in_cone_frac": metrics.time_in_cone_fraction(t, in_cone),
+        "time_in_cone_frac": metrics.time_in_cone_fraction(t, in_cone, known),
         "bits_delivered": bits,
         "mean_bitrate_bps": bits / duration if duration > 0 else 0.0,
         "loc_rmse_m": localization_rmse(messages),
-        "link_up_frac": metrics.time_in_cone_fraction(t, link_up),
+        "link_up_frac": metrics.time_in_cone_fraction(t, link_up, known),
     }
 
 
+def series_of(sc: Scenario, rec: RunRecord) -> Series:
+    """The run's series, with a NaN row and ``gap`` 1 for each control period without an AUV
+    state between the first and the last (a killed plant being restarted), each hole named
+    from the run's service events. Lockstep states are exactly one period apart, so any
+    missing tick is a hole; in realtime a step may be late under load, and only a hole longer
+    than 3 periods is one."""
+    max_step_s = 1.5 * sc.dt_s if sc.clock == "lockstep" else 3.0 * sc.dt_s
+    return build_series(rec.messages, sc.dt_s, max_step_s, rec.service_events)
+
+
 def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]:
-    """metrics.json content (keys :data:`METRIC_KEYS` plus issue-specific extras) and series."""
-    series = build_series(rec.messages)
+    """metrics.json content (keys :data:`METRIC_KEYS` plus issue-specific extras) and series.
+
+    Every status answer is read checked (:mod:`hil.results.status_check`): a field of the
+    wrong type or shape is counted under ``untrusted``, not read."""
+    checked = check_statuses(rec.statuses, rec.retired_statuses)
+    series = series_of(sc, rec)
     m = compute_metrics(sc, series, rec.messages)
     services = []
     for name in SERVICES:
-        st = rec.statuses.get(name, {})
+        st = checked.final.get(name, {})
         services.append(
             {
                 "name": name,
@@ -91,7 +117,7 @@ def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]
                 "rejected": int(st.get("rejected", 0)),
             }
         )
-    ctrl = rec.statuses.get("controller", {})
+    ctrl = checked.final.get("controller", {})
     doc: dict[str, Any] = {
         "t_a_s": m["t_a_s"],
         "t_b_s": m["t_b_s"],
@@ -111,25 +137,38 @@ def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]
         "services": services,
         "mpc_failures": int(ctrl.get("mpc_failures", 0)),
     }
-    doc.update(fault_metrics(rec, series))
-    doc.update(untrusted_metrics(rec))
+    doc.update(fault_metrics(rec, series, checked))
+    doc.update(untrusted_metrics(rec, checked))
+    if series.gaps:  # only then: the document of a run without a hole is unchanged
+        doc["gaps"] = [g.as_dict() for g in series.gaps]
     complete, reason = completeness(sc, series)
     doc["complete"] = complete
     doc["reason"] = reason
     return doc, series
 
 
-def untrusted_metrics(rec: RunRecord) -> dict[str, Any]:
+def untrusted_metrics(rec: RunRecord, checked: CheckedStatuses | None = None) -> dict[str, Any]:
     """Implausible messages refused during the run, per topic (shared/plausibility.py): by
     every service (every incarnation) and by the harness itself. Without --secure these are
-    the forgeries and floods that were caught; plausible forgeries are not (docs/security.md)."""
-    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    the forgeries and floods that were caught; plausible forgeries are not (docs/security.md).
+
+    The status fields the harness refused (hil/harness/status.py) count here too, as
+    ``status/NAME`` (fields refused in NAME's answers), and are listed in
+    ``status_fields_refused`` (service, field, why) when there are any."""
+    if checked is None:
+        checked = check_statuses(rec.statuses, rec.retired_statuses)
     per_topic: dict[str, int] = dict(rec.untrusted_by_harness)
-    for st in statuses:
+    for st in checked.every():
         for topic, n in (st.get("untrusted_by_topic") or {}).items():
             per_topic[str(topic)] = per_topic.get(str(topic), 0) + int(n)
+    for key, n in refusal_counts(checked.refusals).items():
+        per_topic[key] = per_topic.get(key, 0) + n
     total = sum(per_topic.values())
-    return {"untrusted": dict(sorted(per_topic.items())), "untrusted_total": total}
+    return {
+        "untrusted": dict(sorted(per_topic.items())),
+        "untrusted_total": total,
+        **refusal_metrics(checked.refusals),
+    }
 
 
 def completeness(sc: Scenario, series: Any) -> tuple[bool, str]:
@@ -156,18 +195,23 @@ def incomplete_document(sc: Scenario, reason: str) -> dict[str, Any]:
     }
 
 
-def fault_metrics(rec: RunRecord, series: Any) -> dict[str, Any]:
+def fault_metrics(rec: RunRecord, series: Any, checked: CheckedStatuses) -> dict[str, Any]:
     """Fault accounting of metrics.json (docs/faults.md): per-topic impairment counters
     (summed over every service and every incarnation of a restarted one), watchdog trips,
-    restarts, and the time the link was down after the first cone arrival."""
-    statuses = [*rec.statuses.values(), *(s for v in rec.retired_statuses.values() for s in v)]
+    restarts, and the time the link was down after the first cone arrival (a gap's rows,
+    without an AUV state, count as neither: not in the cone, not an outage)."""
+    statuses = checked.every()
     ctrl = [s for s in statuses if s.get("name") == "controller"]
+    in_cone, link_up = series["in_cone"] > 0.5, series["link_up"] > 0.5
+    known = series.known()
+    if known is not None:
+        in_cone, link_up = in_cone & known, link_up | ~known
     return {
         "faults": aggregate_fault_counts(statuses),
         "watchdog_trips": sum(int(s.get("watchdog_trips", 0)) for s in ctrl),
         "restarts": sum(rec.restarts.values()),
         "restarts_by_service": dict(rec.restarts),
-        "link_outage_s": link_outage_s(series.t, series["in_cone"] > 0.5, series["link_up"] > 0.5),
+        "link_outage_s": link_outage_s(series.t, in_cone, link_up),
         "service_events": list(rec.service_events),
         "fault_events": [e for s in statuses for e in s.get("fault_events", [])],
     }
@@ -216,9 +260,10 @@ def offload_accounting(
     jdir = Path(sc.offload.journal_dir) if sc.offload.journal_dir else out_dir / "offload"
     if not jdir.is_dir():  # hil report of a recording: the journals stay with the modems
         return None
-    data = data_metrics(
-        jdir, rec.statuses, rec.retired_statuses, series.t, series["bitrate_bps"]
-    )
+    # The checked answers (hil/results/status_check.py): data_metrics reads their offload
+    # counters with int(), which a string or a NaN from a device would make raise.
+    checked = check_statuses(rec.statuses, rec.retired_statuses)
+    data = data_metrics(jdir, checked.final, checked.retired, series.t, series["bitrate_bps"])
     return data, data_series(jdir)
 
 
@@ -229,5 +274,3 @@ def cut_short_reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     head = text[0] if text else ""
     return f"{type(exc).__name__}: {head}" if not isinstance(exc, RunError) else head
-
-

@@ -213,7 +213,9 @@ def tracking_rmse(
     }
 
 
-def time_in_cone_fraction(t: npt.ArrayLike, in_cone: npt.ArrayLike) -> float:
+def time_in_cone_fraction(
+    t: npt.ArrayLike, in_cone: npt.ArrayLike, known: npt.ArrayLike | None = None
+) -> float:
     """Share of the record's duration spent inside the cone (time-weighted).
 
     Parameters
@@ -221,15 +223,27 @@ def time_in_cone_fraction(t: npt.ArrayLike, in_cone: npt.ArrayLike) -> float:
     t : array_like, shape (n,), n >= 2
         Sample times, s, non-decreasing, spanning a positive duration.
     in_cone : array_like of bool, shape (n,)
+    known : array_like of bool, shape (n,), optional
+        Samples whose state is known (False: a gap row of the series, no AUV state). An
+        unknown sample's interval counts neither inside nor outside: it leaves the duration
+        too. Default: all known.
 
     Returns
     -------
     float
         ``sum(dt_i [in_cone_i]) / (t[-1] - t[0])`` with left-rectangle weights
-        ``dt_i = t[i+1] - t[i]`` (zero-order hold), in [0, 1].
+        ``dt_i = t[i+1] - t[i]`` (zero-order hold), in [0, 1]; with ``known``,
+        ``sum(dt_i [in_cone_i and known_i]) / sum(dt_i [known_i])``.
     """
     ts = _times(t)
     inside = _bools("in_cone", in_cone, ts.size)
+    if known is not None:
+        k = _bools("known", known, ts.size)
+        w = _weights(ts)
+        span = float(np.sum(w[k]))
+        if span <= 0.0:
+            raise ValueError("known: the known samples must span a positive duration")
+        return float(np.sum(w[inside & k]) / span)
     span = float(ts[-1] - ts[0]) if ts.size else 0.0
     if span <= 0.0:
         raise ValueError("t: must span a positive duration")

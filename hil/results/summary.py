@@ -45,6 +45,11 @@ def summary_table(doc: dict[str, Any]) -> str:
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
         ),
     ]
+    refused = doc.get("status_fields_refused") or []
+    if refused:
+        rows.append(("status fields refused", _refusals_line(refused, doc.get("untrusted", {}))))
+    for i, g in enumerate(doc.get("gaps") or []):
+        rows.append(("gap in the series" if i == 0 else "", _gap_line(g)))
     if doc.get("data"):
         from hil.results.offload import summary_line
 
@@ -62,3 +67,18 @@ def summary_table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _refusals_line(refused: list[dict[str, Any]], untrusted: dict[str, Any]) -> str:
+    """How many status fields each service had refused, and the first three by name."""
+    per = {k.split("/", 1)[1]: v for k, v in sorted(untrusted.items()) if k.startswith("status/")}
+    head = ", ".join(f"{name} {n}" for name, n in per.items()) or str(len(refused))
+    named = "; ".join(f"{r['service']}.{r['field']} ({r['why']})" for r in refused[:3])
+    more = sum(per.values()) - min(len(refused), 3)
+    return f"{head}: {named}" + (f"; and {more} more (metrics.json)" if more > 0 else "")
+
+
+def _gap_line(g: dict[str, Any]) -> str:
+    """One gap: when, how many rows, why (its rows are NaN in the AUV's columns)."""
+    return (
+        f"t = {g['start_s']:.2f} - {g['end_s']:.2f} s, {g['rows']} rows without an AUV state "
+        f"(gap = 1 in series.csv): {g['reason']}"
+    )
