@@ -30,7 +30,7 @@ from services.modem.arq import (
     read_records,
     receiver_log,
     sender_log,
-    synthetic_frame,
+    synthetic_bytes,
 )
 
 FRAME = 64
@@ -171,7 +171,7 @@ def test_synthetic_sha_matches_a_direct_hash() -> None:
     link.tx.grow(5, 1000, 1000, 0, 0.0)
     link.tx.close(5, 0.0)
     direct = hashlib.sha256(
-        b"".join(synthetic_frame(99, 5, i, min(FRAME, 1000 - i * FRAME)) for i in range(16))
+        b"".join(synthetic_bytes(99, 5, i * FRAME, min(FRAME, 1000 - i * FRAME)) for i in range(16))
     ).digest()
     assert link.tx.transfers[5].sha256 == direct
 
@@ -271,7 +271,7 @@ def test_acks_stay_small_over_many_transfers() -> None:
     rx = ArqReceiver(MemoryJournal(), MemorySink())
     for tid in range(40):
         rx.on_manifest(tid, KIND_SYNTHETIC, True, FRAME, 10, 3, 0.0, bytes(32), 0.0)
-        data = synthetic_frame(3, tid, 0, 10)
+        data = synthetic_bytes(3, tid, 0, 10)
         from services.modem.arq import frame_digest
 
         rx.on_frame(FrameIn(tid, 0, 10, frame_digest(data), 0.0, None), 0.0)

@@ -3,7 +3,8 @@
 The series.csv of ``hil run nominal``, ``hil run faults_drop`` (30 % of the buffers dropped)
 and ``hil run offload`` (a 50 MB transfer, both modems killed and restarted) and their
 metrics.json (without ``wall_s`` and the pids) were hashed on commit 4658c07, before ``hil/``
-was cut into rooms (issue 19); a change of the harness that moves any of them fails here.
+was cut into rooms (issue 19), the offload's metrics.json again for issue 20 (its ``data``
+changed on purpose); a change of the harness that moves any of them fails here.
 The numbers depend on the numeric stack too: when the digests differ *and* the installed
 numpy, scipy, osqp or filterpy is not the one they were made with, the test cannot tell the
 harness from the stack and skips, naming both (re-make the digests with that stack:
@@ -36,7 +37,9 @@ DIGESTS: dict[str, tuple[str, str]] = {  # scenario: (series.csv, metrics.json),
     ),
     "offload": (
         "3b72ef13b1e43b2c97de7e519d8f2f0e0f9ba8d02d3ddc49786ddd6b31a17a5d",
-        "2b4897affe6f834bdb9af657469b6cb1de9983e7630a4dc1053d276f773fb772",
+        # metrics.json re-made for issue 20: the offload's data block changed (frames of 256 B
+        # chosen for goodput, counters from the journals, the goodput bound); series.csv not
+        "67818095fc5642436e552ce7ce7ea05fc2d1fdbea25ae90edf0df14bdce06c48",
     ),
 }
 STACK = {"numpy": "2.4.6", "scipy": "1.17.1", "osqp": "1.1.3", "filterpy": "2.0.0"}

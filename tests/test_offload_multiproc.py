@@ -59,3 +59,40 @@ def test_file_offload_survives_both_modems_restarting(tmp_path: Path, no_orphans
     got = (out / "offload" / "received" / "transfer_0.bin").read_bytes()
     assert hashlib.sha256(got).digest() == hashlib.sha256(data).digest()
     assert json.loads((out / "metrics.json").read_text())["data"] == d
+
+
+def test_30_mb_file_at_line_rate_with_kills_and_a_blackout(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """The issue's case: a user's 30 MB file through the default offload settings (frames and
+    rates chosen for goodput, hundreds of Mbit/s, 1 MiB messages), both modems killed once
+    mid-transfer and a blackout: delivered exactly once, byte-equal to the source."""
+    data = np.random.default_rng(20).bytes(30_000_000)
+    src = tmp_path / "survey.bin"
+    src.write_bytes(data)
+    sc = scenario(
+        "nominal",
+        duration_s=12.0,
+        offload=OffloadConfig(enabled=True, source="file", file_path=str(src), start_s=5.0),
+        faults=parse_spec(
+            {
+                "topics": {"frames": {"blackouts": [[5.2, 6.0]]}},
+                "services": {
+                    "modem": {"kill_at_s": [5.4], "restart_delay_s": 0.5},
+                    "ship_modem": {"kill_at_s": [6.2], "restart_delay_s": 0.5},
+                },
+            }
+        ),
+    )
+    out = tmp_path / "run"
+    doc = execute(sc, out, progress=False)
+    d = doc["data"]
+    assert doc["restarts_by_service"] == {"modem": 1, "ship_modem": 1}
+    assert d["offered_bytes"] == len(data)
+    assert d["delivered_bytes"] == len(data), d
+    assert d["lost_bytes"] == 0 and d["duplicates_delivered"] == 0
+    assert d["transfers_verified"] == 1 and d["transfers_truncated"] == 0
+    assert d["frames_retransmitted"] > 0  # the blackout and the kills cost retransmissions
+    assert d["frame_bytes"] == [256]  # chosen for goodput under the link model
+    got = (out / "offload" / "received" / "transfer_0.bin").read_bytes()
+    assert got == data

@@ -78,3 +78,26 @@ def scenario_of_run_dir(run_dir: Path | None) -> Scenario:
         return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
     except (ValueError, TypeError):
         return base
+
+
+def resume_offload(sc: Scenario) -> Scenario:
+    """``sc`` with the offload's ``time_offset_s`` set when its ``journal_dir`` already holds an
+    earlier run's journals (docs/offload.md, "Resuming"): the journals' clock then goes on
+    from where they end (plus one period), so this run's latencies and windows are right.
+
+    A run into ``OUT/offload`` (an empty ``journal_dir``) never resumes: ``hil run`` clears it.
+    """
+    off = sc.offload
+    if not (off.enabled and off.journal_dir):
+        return sc
+    from services.modem.arq import journal_end_time, read_records  # only offload runs pay
+
+    jdir = Path(off.journal_dir)
+    end = max(
+        (journal_end_time(read_records(jdir / f"{n}.journal")) for n in ("modem", "ship_modem")),
+        default=0.0,
+    )
+    if end <= 0.0:
+        return sc
+    offload = dataclasses.replace(off, time_offset_s=round(end + sc.dt_s, 9))
+    return dataclasses.replace(sc, offload=offload)

@@ -255,15 +255,18 @@ def offload_accounting(
     (hil/results/offload.py)."""
     if not sc.offload.enabled:
         return None
-    from hil.results.offload import data_metrics, data_series
+    from hil.results.offload import LinkSeries, data_metrics, data_series
 
     jdir = Path(sc.offload.journal_dir) if sc.offload.journal_dir else out_dir / "offload"
     if not jdir.is_dir():  # hil report of a recording: the journals stay with the modems
         return None
-    # The checked answers (hil/results/status_check.py): data_metrics reads their offload
-    # counters with int(), which a string or a NaN from a device would make raise.
+    # The checked answers (hil/results/status_check.py): the counters of a modem that keeps
+    # no journal here (a device) come from its statuses, which are input like any other.
     checked = check_statuses(rec.statuses, rec.retired_statuses)
-    data = data_metrics(jdir, checked.final, checked.retired, series.t, series["bitrate_bps"])
+    link = LinkSeries(
+        series.t, series["bitrate_bps"], series["link_up"] > 0.5, sc.modem.optical.ber
+    )
+    data = data_metrics(jdir, checked.final, checked.retired, link, sc.offload)
     return data, data_series(jdir)
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 from hil.harness.launcher import run_scenario
 from hil.harness.options import RunOptions
-from hil.harness.run_dir import dump_json, mark_run_json
+from hil.harness.run_dir import dump_json, mark_run_json, resume_offload
 from hil.harness.scenario import Scenario
 from hil.observe.foxglove.convert import ViewBuilder
 from hil.observe.foxglove.events import planned_events
@@ -65,6 +65,7 @@ def execute(
     (hil/observe/foxglove/live.py); with ``shadow``, the emulated twin of each external service
     beside it (hil/bringup/shadow.py)."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    sc = resume_offload(sc)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
     opts = RunOptions(
         out_dir=out_dir,

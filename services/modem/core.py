@@ -815,8 +815,9 @@ class LineChoice:
 def choose_line_rate(
     root_gap: float,
     frame_bits: int,
-    ladder_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS,
+    ladder_bps: ArrayLike = DEFAULT_LINE_RATES_BPS,
     demand_bps: float | None = None,
+    max_losses_per_s: float | None = None,
 ) -> LineChoice:
     """Rung of the rate ladder with the largest expected frame goodput ``B (1 - FER(B))``;
     with ``demand_bps``, the slowest rung (so the fewest frame errors) whose expected goodput
@@ -832,6 +833,11 @@ def choose_line_rate(
         Available line rates, bit/s.
     demand_bps : float, optional
         What the sender has to send, bit/s (its queue over one period).
+    max_losses_per_s : float, optional
+        Most frame losses per second the acknowledgements can name (ranges per ack over the
+        ack interval): faster rates lose more frames than the return channel can report,
+        and the holes it cannot name are repaired only by timeouts. Rates beyond it are left
+        out (the slowest rate stays, whatever its losses).
 
     Returns
     -------
@@ -843,6 +849,10 @@ def choose_line_rate(
     ber = line_ber(root_gap, rates)
     fer = frame_error_prob(ber, frame_bits)
     good = rates * (1.0 - fer)
+    if max_losses_per_s is not None:
+        over = fer * rates / frame_bits > max_losses_per_s
+        over[int(np.argmin(rates))] = False
+        good = np.where(over, -1.0, good)
     i = int(np.argmax(good))
     if demand_bps is not None:
         enough = np.flatnonzero(good >= demand_bps)
@@ -853,16 +863,134 @@ def choose_line_rate(
     return LineChoice(float(rates[i]), float(ber[i]), float(fer[i]))
 
 
+#: Frame lengths a modem may choose (payload bytes; the header comes on top).
+FRAME_BYTES_MIN, FRAME_BYTES_MAX = 256, 65536
+#: Neighbouring rates of a modem's continuous rate setting differ by this factor (1 %).
+RATE_STEP = 1.01
+
+
+def line_rate_grid(lo_bps: float, hi_bps: float) -> FloatArray:
+    """The rates of a continuous rate setting from ``lo_bps`` to ``hi_bps``, 1 % apart.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Increasing, both ends included (``n`` = 1 when they are equal).
+    """
+    require(0 < lo_bps <= hi_bps, "line_rate_range_bps", "must be 0 < low <= high")
+    n = math.ceil(math.log(hi_bps / lo_bps) / math.log(RATE_STEP)) + 1
+    return np.geomspace(lo_bps, hi_bps, max(n, 1))
+
+
+def best_payload_bytes(
+    ber: ArrayLike,
+    header_bytes: int,
+    lo_bytes: int = FRAME_BYTES_MIN,
+    hi_bytes: int = FRAME_BYTES_MAX,
+) -> FloatArray:
+    """Payload length ``L`` that maximises ``(1 - BER)^(8 (L + H)) L / (L + H)``.
+
+    The log of it is concave in ``L``; its stationary point solves
+    ``1/L - 1/(L + H) = -8 log(1 - BER)``, i.e. ``L = (sqrt(H^2 + 4 H / a) - H) / 2`` with
+    ``a = -8 log1p(-BER)``; clipped to ``[lo_bytes, hi_bytes]`` it is the best length there.
+
+    Parameters
+    ----------
+    ber : array_like, shape (...)
+        Bit error rate in [0, 0.5].
+    header_bytes : int
+        Per-frame overhead ``H`` on the line, bytes.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Payload bytes (not rounded).
+    """
+    h = float(header_bytes)
+    a = -8.0 * np.log1p(-np.clip(np.asarray(ber, dtype=float), 0.0, 0.5))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        length = np.where(a > 0, (np.sqrt(h * h + 4.0 * h / a) - h) / 2.0, float(hi_bytes))
+    if h == 0.0:
+        length = np.full_like(a, float(lo_bytes))  # no overhead: shorter is always better
+    return np.asarray(np.clip(length, lo_bytes, hi_bytes), dtype=float)
+
+
+def expected_goodput_bps(
+    root_gap: ArrayLike, rate_bps: ArrayLike, payload_bytes: ArrayLike, header_bytes: int
+) -> FloatArray:
+    """Expected payload goodput ``B (1 - FER(B, L)) L / (L + H)`` of a modem at line rate
+    ``B`` sending frames of ``L`` payload bytes and ``H`` header bytes (arguments broadcast).
+    """
+    b = np.asarray(rate_bps, dtype=float)
+    length = np.asarray(payload_bytes, dtype=float)
+    ber = np.clip(line_ber(root_gap, b), 0.0, 1.0 - 1e-16)
+    ok = np.exp(8.0 * (length + header_bytes) * np.log1p(-ber))
+    return np.asarray(b * ok * length / (length + header_bytes), dtype=float)
+
+
+def goodput_bound_bps(
+    root_gap: ArrayLike,
+    rates_bps: ArrayLike,
+    header_bytes: int,
+    lo_bytes: int = FRAME_BYTES_MIN,
+    hi_bytes: int = FRAME_BYTES_MAX,
+) -> FloatArray:
+    """The most expected goodput any rate of ``rates_bps`` and any frame length in
+    ``[lo_bytes, hi_bytes]`` gives under the link model (the best length exactly, per rate).
+
+    Parameters
+    ----------
+    root_gap : array_like, shape (n,)
+        ``sqrt(n_s + n_n) - sqrt(n_n)`` per sample, sqrt(1/s).
+    rates_bps : array_like, shape (m,)
+        The rates the modem can use (:func:`line_rate_grid` or a ladder).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        bit/s of payload.
+    """
+    g = np.atleast_1d(np.asarray(root_gap, dtype=float))[:, None]
+    rates = np.asarray(rates_bps, dtype=float)[None, :]
+    ber = line_ber(g, rates)
+    length = best_payload_bytes(ber, header_bytes, lo_bytes, hi_bytes)
+    good = expected_goodput_bps(g, rates, length, header_bytes)
+    return np.asarray(good.max(axis=1), dtype=float)
+
+
+@functools.lru_cache(maxsize=16)
+def best_frame_bytes(
+    header_bytes: int, lo_bytes: int = FRAME_BYTES_MIN, hi_bytes: int = FRAME_BYTES_MAX
+) -> int:
+    """The frame length (payload bytes) a modem uses when the scenario leaves it open.
+
+    With ``x = B / root_gap^2`` the BER depends on ``x`` alone, so the expected goodput is
+    ``root_gap^2 f(x, L)``: the best length does not depend on where the vehicle is, as long as
+    its best rate lies inside the rate range. It is found once, over ``x`` 1 % apart, with the
+    best length per ``x`` from :func:`best_payload_bytes`, and rounded to whole bytes.
+    """
+    x = np.geomspace(1e-3, 10.0, 1000)
+    ber = line_ber(1.0, x)
+    length = best_payload_bytes(ber, header_bytes, lo_bytes, hi_bytes)
+    good = expected_goodput_bps(1.0, x, length, header_bytes)
+    return round(float(length[int(np.argmax(good))]))
+
+
 __all__ = [
     "DEFAULT_LINE_RATES_BPS",
+    "FRAME_BYTES_MAX",
+    "FRAME_BYTES_MIN",
     "K_B_J_PER_K",
     "Q_E_C",
+    "RATE_STEP",
     "Cone",
     "LineChoice",
     "LinkArrays",
     "LinkState",
     "OpticalLinkConfig",
     "background_current_a",
+    "best_frame_bytes",
+    "best_payload_bytes",
     "bitrate_at",
     "bitrate_bps",
     "calibrate_background_radiance",
@@ -870,10 +998,13 @@ __all__ = [
     "choose_line_rate",
     "concentrator_gain",
     "effective_area",
+    "expected_goodput_bps",
     "fov_solid_angle_sr",
     "frame_error_prob",
+    "goodput_bound_bps",
     "lambert_order",
     "line_ber",
+    "line_rate_grid",
     "link_budget",
     "link_budget_arrays",
     "noise_count_rate_per_s",

@@ -10,11 +10,14 @@ period when the scenario's ``offload`` section is enabled:
 2. acknowledgements that have come back over the return channel by now are applied (the
    acoustic return delays each by ``ack_delay_s``; the optical return only works while the
    optical link is up);
-3. the **packet channel** (``services.modem.core``): the modem picks the line rate of its
-   ladder from the received power: the slowest rung whose expected frame goodput carries its
-   queue in this period, or, when none does, the rung with the best goodput. The frame loss
-   thus follows the same link budget as the capacity; the period's frame slots are
-   ``line rate x dt / frame bits`` (fractions carried over);
+3. the **packet channel** (``services.modem.core``): the modem picks its line rate, from a
+   continuous range (1 % steps) or a ladder, from the received power: the slowest rate whose
+   expected frame goodput carries its queue in this period, or, when none does, the rate with
+   the best goodput. Its frame length, unless the scenario sets one, is the one that
+   maximises the expected goodput ``R (1 - FER(R, L)) L / (L + H)`` under the same model
+   (:func:`services.modem.core.best_frame_bytes`). The frame loss thus follows the same link
+   budget as the capacity; the period's frame slots are ``line rate x dt / frame bits``
+   (fractions carried over);
 4. the **ARQ sender** fills the slots (timed-out retransmissions first, then new frames), and
    each frame is lost with the frame error probability at that rate (seeded per tick, so a
    restart does not change the channel's draws);
@@ -47,7 +50,14 @@ from services.modem.arq import (
     Journal,
     MemoryJournal,
 )
-from services.modem.core import DEFAULT_LINE_RATES_BPS, LineChoice, choose_line_rate
+from services.modem.core import (
+    FRAME_BYTES_MAX,
+    FRAME_BYTES_MIN,
+    LineChoice,
+    best_frame_bytes,
+    choose_line_rate,
+    line_rate_grid,
+)
 from shared.config import require
 from shared.protocol import (
     FRAME_FLAG_PAYLOAD,
@@ -81,12 +91,21 @@ class OffloadConfig:
         When the source starts.
     storage_limit_bytes : int
         The AUV's storage for data not yet acknowledged; beyond it the source is refused.
-    frame_bytes, frame_header_bytes : int
-        Payload per frame and the line overhead per frame (header, CRC).
-    line_rates_bps : tuple of float
-        The modem's rate ladder.
+    frame_bytes : int or None
+        Payload per frame; None (the default): the length that maximises the expected
+        goodput under the link model, chosen from 256 B to 64 KiB
+        (:func:`services.modem.core.best_frame_bytes`; 256 B with a 32 B header).
+    frame_header_bytes : int
+        Line overhead per frame (header, CRC).
+    line_rates_bps : tuple of float or None
+        A ladder of rates, for a modem that has one; None (the default): any rate of
+        ``line_rate_range_bps``, 1 % apart.
+    line_rate_range_bps : (float, float)
+        Slowest and fastest line rate, bit/s.
     window_frames : int
-        Most frames in flight (sent, unacknowledged).
+        Most frames in flight (sent, neither delivered nor held at the ship). The default is
+        larger than the fastest rate times the acoustic ack round trip in frames, so that the
+        storage, not the window, bounds what is in flight.
     rto_s : float or None
         Retransmission timeout; None: ``ack_interval_s + ack_delay_s + 1 s`` (acoustic) or
         ``0.5 s`` (optical).
@@ -96,8 +115,10 @@ class OffloadConfig:
         no delay, lost while the link is down).
     ack_interval_s, ack_delay_s : float
         Acoustic return: period and delay of acknowledgements.
-    ack_max_ranges : int
-        Most selective ranges per acknowledgement (an acoustic packet is small).
+    ack_max_ranges : int or None
+        Most selective ranges per acknowledgement. None (the default): 64 on the acoustic
+        return (an acoustic packet is small: 512 B of ranges a second) and 1000, the
+        protocol's most, on the optical one.
     manifest_interval_s : float
         Manifests of unverified transfers are repeated this often while the link is up.
     max_frames_per_message : int
@@ -107,6 +128,11 @@ class OffloadConfig:
         ``OUT/offload``. Empty: journals in memory (a restart then loses the state).
     fsync : bool
         fsync the journals at every flush (survive a power cut, not only a process kill).
+        Either way an ack names only frames whose records have been flushed.
+    time_offset_s : float
+        Added to the run's time in everything the journals hold (set by ``hil run`` when it
+        resumes on a ``journal_dir`` that holds an earlier run: the journals' time then goes
+        on from where that run ended, so latencies and windows stay right). 0 otherwise.
     """
 
     enabled: bool = False
@@ -117,19 +143,21 @@ class OffloadConfig:
     transfer_bytes: int = 50_000_000
     start_s: float = 0.0
     storage_limit_bytes: int = 64 << 20
-    frame_bytes: int = 16384
+    frame_bytes: int | None = None
     frame_header_bytes: int = 32
-    line_rates_bps: tuple[float, ...] = DEFAULT_LINE_RATES_BPS
-    window_frames: int = 4096
+    line_rates_bps: tuple[float, ...] | None = None
+    line_rate_range_bps: tuple[float, float] = (1e6, 1e9)
+    window_frames: int = 1 << 22
     rto_s: float | None = None
     return_channel: Literal["acoustic", "optical"] = "acoustic"
     ack_interval_s: float = 1.0
     ack_delay_s: float = 0.5
-    ack_max_ranges: int = 64
+    ack_max_ranges: int | None = None
     manifest_interval_s: float = 1.0
     max_frames_per_message: int = 256
     journal_dir: str = ""
     fsync: bool = False
+    time_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.rate_bps >= 0, "rate_bps", "must be >= 0 bit/s")
@@ -137,19 +165,31 @@ class OffloadConfig:
         require(self.transfer_bytes > 0, "transfer_bytes", "must be > 0")
         require(self.start_s >= 0, "start_s", "must be >= 0 s")
         require(self.storage_limit_bytes > 0, "storage_limit_bytes", "must be > 0")
-        require(0 < self.frame_bytes <= 1 << 20, "frame_bytes", "must be in (0, 1 MiB]")
+        require(
+            self.frame_bytes is None or 0 < self.frame_bytes <= 1 << 20,
+            "frame_bytes",
+            "must be in (0, 1 MiB], or null to be chosen for goodput",
+        )
         require(self.frame_header_bytes >= 0, "frame_header_bytes", "must be >= 0")
         require(
-            len(self.line_rates_bps) > 0 and all(r > 0 for r in self.line_rates_bps),
+            self.line_rates_bps is None
+            or (len(self.line_rates_bps) > 0 and all(r > 0 for r in self.line_rates_bps)),
             "line_rates_bps",
-            "must be a non-empty list of rates > 0 bit/s",
+            "must be a non-empty list of rates > 0 bit/s, or null for the range",
         )
+        lo, hi = self.line_rate_range_bps
+        require(0 < lo <= hi, "line_rate_range_bps", "must be [low, high] with 0 < low <= high")
         require(self.window_frames > 0, "window_frames", "must be > 0")
         require(self.rto_s is None or self.rto_s > 0, "rto_s", "must be > 0 s or null")
         require(self.ack_interval_s > 0, "ack_interval_s", "must be > 0 s")
         require(self.ack_delay_s >= 0, "ack_delay_s", "must be >= 0 s")
-        require(0 < self.ack_max_ranges <= 1000, "ack_max_ranges", "must be in [1, 1000]")
+        require(
+            self.ack_max_ranges is None or 0 < self.ack_max_ranges <= 1000,
+            "ack_max_ranges",
+            "must be in [1, 1000], or null for the return channel's default",
+        )
         require(self.manifest_interval_s > 0, "manifest_interval_s", "must be > 0 s")
+        require(self.time_offset_s >= 0, "time_offset_s", "must be >= 0 s")
         require(
             0 < self.max_frames_per_message <= 1000,
             "max_frames_per_message",
@@ -170,6 +210,26 @@ class OffloadConfig:
                 f"{self.file_path} has {size} bytes: must be > 0 and fit the AUV's storage "
                 f"(storage_limit_bytes {self.storage_limit_bytes})",
             )
+
+    @property
+    def max_ranges(self) -> int:
+        """Ranges per acknowledgement in use (``ack_max_ranges`` or the channel's default)."""
+        if self.ack_max_ranges is not None:
+            return self.ack_max_ranges
+        return 64 if self.return_channel == "acoustic" else 1000
+
+    @property
+    def payload_bytes(self) -> int:
+        """The frame length in use: ``frame_bytes``, or the one chosen for goodput."""
+        if self.frame_bytes is not None:
+            return self.frame_bytes
+        return best_frame_bytes(self.frame_header_bytes, FRAME_BYTES_MIN, FRAME_BYTES_MAX)
+
+    def line_rates(self) -> np.ndarray:
+        """The rates the modem can use, bit/s, increasing (the ladder, or the range's grid)."""
+        if self.line_rates_bps is not None:
+            return np.sort(np.asarray(self.line_rates_bps, dtype=float))
+        return line_rate_grid(*self.line_rate_range_bps)
 
     @property
     def retransmission_timeout_s(self) -> float:
@@ -220,7 +280,7 @@ class Workload:
             tid = pos // span
             end = min((tid + 1) * span, target)
             if tid not in tx.transfers:
-                tx.open_transfer(tid, kind, self.cfg.frame_bytes, self.seed, t_s)
+                tx.open_transfer(tid, kind, self.cfg.payload_bytes, self.seed, t_s)
             tr = tx.transfers[tid]
             free = max(self.cfg.storage_limit_bytes - tx.storage_bytes(), 0)
             chunk = end - pos
@@ -231,6 +291,14 @@ class Workload:
             at_end = pos == (tid + 1) * span or pos == self._stream_end()
             if at_end and not tr.closed:
                 tx.close(tid, t_s)
+        for tr in tx.transfers.values():
+            # A restart whose journal lost the close record (damaged): the source is past the
+            # transfer's end, so it is whole; close it again (its SHA-256 is recomputed).
+            if not tr.closed and self._span_end(tr.tid) <= pos:
+                tx.close(tr.tid, t_s)
+
+    def _span_end(self, tid: int) -> int:
+        return min((tid + 1) * max(self.transfer_size(), 1), self._stream_end())
 
     def _stream_end(self) -> int:
         return self.file_size if self.cfg.source == "file" else self.cfg.total_bytes
@@ -238,6 +306,9 @@ class Workload:
 
 class OffloadSender:
     """AUV side of the offload, called by the modem service (see the module docstring)."""
+
+    #: Counters of this layer, kept in the sender's journal beside the ARQ's own.
+    COUNTS = ("frames_lost_channel", "frames_through", "acks_received")
 
     def __init__(self, cfg: OffloadConfig, seed: int) -> None:
         self.cfg = cfg
@@ -254,23 +325,41 @@ class OffloadSender:
                 return fh.read(n)
 
         self.workload = Workload(cfg, seed, file_size)
+        journal = cfg.journal("modem")
         self.tx = ArqSender(
-            cfg.journal("modem"), cfg.retransmission_timeout_s, cfg.window_frames, read_file
+            journal, cfg.retransmission_timeout_s, cfg.window_frames, read_file, self.COUNTS
         )
-        self.frame_bits = 8 * (cfg.frame_bytes + cfg.frame_header_bytes)
+        scan = getattr(journal, "scan", None)
+        self.journal_notes = [scan.describe()] if scan is not None and scan.describe() else []
+        self.journal_notes += self.tx.replay_notes
+        self.frame_bits = 8 * (cfg.payload_bytes + cfg.frame_header_bytes)
+        self.rates_bps = cfg.line_rates()
         self.credit_bits = 0.0
+        self.pending: list[FrameAck] = []  # off the bus, not yet through the return channel
         self.acks: list[tuple[float, FrameAck]] = []
         self.t_manifest = -math.inf
         self.announced: dict[int, int] = {}  # transfer id -> closed flag last announced
-        self.counts = {"frames_lost_channel": 0, "frames_through": 0, "acks_received": 0}
         self.line_rate_bps = 0.0
         self.frame_error_prob = 1.0
 
-    def on_ack(self, msg: FrameAck, t_s: float) -> None:
-        """An ack came off the bus: it takes effect when the return channel delivers it."""
-        self.counts["acks_received"] += 1
+    @property
+    def counts(self) -> dict[str, int]:
+        return self.tx.counts
+
+    def on_ack(self, msg: FrameAck) -> None:
+        """An ack came off the bus; :meth:`step` puts it through the return channel."""
+        self.tx.counts["acks_received"] += 1
+        self.pending.append(msg)
+
+    def _return_channel(self, t_s: float, dt_s: float) -> None:
+        """Schedule the acks that arrived since the last period. The acoustic delay is counted
+        from when the ship made the ack; whatever the bus added beyond the one period every
+        message takes in lockstep (injected latency, a slow network) comes on top."""
         delay = self.cfg.ack_delay_s if self.cfg.return_channel == "acoustic" else 0.0
-        self.acks.append((msg.t_s + delay, msg))
+        for msg in self.pending:
+            late_s = max(t_s - msg.t_s - dt_s, 0.0)
+            self.acks.append((msg.t_s + delay + late_s, msg))
+        self.pending.clear()
 
     def _apply_acks(self, t_s: float, link_up: bool) -> None:
         due = [(t, a) for t, a in self.acks if t <= t_s + 1e-9]
@@ -278,19 +367,25 @@ class OffloadSender:
         if self.cfg.return_channel == "optical" and not link_up:
             return  # the optical return is down with the link: these acks are lost
         for _t, ack in due:
-            self.tx.on_ack(ack_entries(ack), ack.t_s)
+            self.tx.on_ack(ack_entries(ack), ack.t_s + self.cfg.time_offset_s)
 
     def step(self, t_s: float, k: int, dt_s: float, root_gap: float) -> list[tuple[str, Message]]:
-        """One period: returns ``(topic, message)`` pairs to publish."""
-        self.workload.advance(self.tx, t_s)
-        alive = choose_line_rate(root_gap, self.frame_bits, self.cfg.line_rates_bps)
+        """One period: returns ``(topic, message)`` pairs to publish (their header time is the
+        run's ``t_s``; what is journaled is on the journals' clock, ``t_s`` + the offset)."""
+        t_j = t_s + self.cfg.time_offset_s
+        self.workload.advance(self.tx, t_j)
+        self._return_channel(t_s, dt_s)
+        alive = choose_line_rate(root_gap, self.frame_bits, self.rates_bps)
         self._apply_acks(t_s, alive.line_rate_bps > 0)
         # Light load: the slowest rate that still carries the queue in this period (fewer
         # frame errors, so fewer holes that hold up in-order delivery for an ack round trip).
-        demand = self.tx.sendable(t_s) * self.frame_bits / dt_s
+        # Never more losses than the acks can name (the acoustic return is the bottleneck).
+        demand = self.tx.sendable(t_j) * self.frame_bits / dt_s
+        ack_every_s = self.cfg.ack_interval_s if self.cfg.return_channel == "acoustic" else dt_s
         choice = choose_line_rate(
-            root_gap, self.frame_bits, self.cfg.line_rates_bps, demand_bps=demand
-        )
+            root_gap, self.frame_bits, self.rates_bps, demand_bps=demand,
+            max_losses_per_s=self.cfg.max_ranges / ack_every_s,
+        )  # fmt: skip
         self.line_rate_bps, self.frame_error_prob = choice.line_rate_bps, choice.frame_error_prob
         out: list[tuple[str, Message]] = []
         if choice.line_rate_bps <= 0:
@@ -300,17 +395,17 @@ class OffloadSender:
             self.credit_bits += choice.line_rate_bps * dt_s
             n_slots = int(self.credit_bits // self.frame_bits)
             self.credit_bits -= n_slots * self.frame_bits
-            frames = self.tx.select(t_s, n_slots)
+            frames = self.tx.select(t_j, n_slots)
             tick = k if k >= 0 else round(t_s / dt_s)  # realtime steps have no tick number
             rng = np.random.default_rng([self.seed, tick, 0x0F])  # the channel's draws
             lost = rng.random(len(frames)) < choice.frame_error_prob
-            self.counts["frames_lost_channel"] += int(lost.sum())
+            self.tx.counts["frames_lost_channel"] += int(lost.sum())
             through = [f for f, gone in zip(frames, lost, strict=True) if not gone]
-            self.counts["frames_through"] += len(through)
+            self.tx.counts["frames_through"] += len(through)
             for batch in batches(through, self.cfg.max_frames_per_message):
                 out.append(("frames", frames_message(batch, t_s, choice)))
         self.tx.note_backlog()
-        self.tx.flush()
+        self.tx.flush()  # the sends are journaled before they are published
         return out
 
     def _manifests(self, t_s: float) -> list[tuple[str, Message]]:
@@ -347,7 +442,6 @@ class OffloadSender:
         return {
             "offered_bytes": tx.offered_bytes(),
             "storage_bytes": tx.storage_bytes(),
-            "backlog_peak_bytes": tx.backlog_peak_bytes,
             "storage_overflow_bytes": tx.overflow_bytes,
             "transfers": len(tx.transfers),
             "transfers_verified_acked": sum(
@@ -355,8 +449,9 @@ class OffloadSender:
             ),
             "line_rate_bps": self.line_rate_bps,
             "frame_error_prob": self.frame_error_prob,
+            "frame_bytes": self.cfg.payload_bytes,
+            "journal_notes": list(self.journal_notes),
             **tx.counts,
-            **self.counts,
         }
 
 

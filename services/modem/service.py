@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import ClassVar
@@ -16,6 +17,8 @@ from services.modem.offload import OffloadConfig, OffloadSender
 from shared.config import require
 from shared.protocol import AuvState, DataChunk, FrameAck, LinkStatus, Message, ShipState
 from shared.runtime import Outputs, RuntimeConfig, Service
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,8 @@ class ModemService(Service[ModemConfig]):
         self.offload = (
             OffloadSender(cfg.offload, runtime.seed) if cfg.offload.enabled else None
         )
+        for note in self.offload.journal_notes if self.offload is not None else ():
+            log.warning("modem: send journal: %s", note)
 
     def on_message(self, topic: str, msg: Message) -> None:
         if isinstance(msg, ShipState):
@@ -74,7 +79,7 @@ class ModemService(Service[ModemConfig]):
             self.auv = msg
         elif isinstance(msg, FrameAck):
             if self.offload is not None:
-                self.offload.on_ack(msg, msg.t_s)
+                self.offload.on_ack(msg)
         elif isinstance(msg, DataChunk):
             if self.queued_bytes + msg.n_bytes > self.cfg.queue_limit_bytes:
                 self.counts["chunks_refused"] += 1

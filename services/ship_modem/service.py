@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,12 +13,15 @@ from services.modem.arq import (
     ArqReceiver,
     DirSink,
     FrameIn,
+    JournalScan,
     MemorySink,
     OutputSink,
 )
 from services.modem.offload import OffloadConfig, ack_message
 from shared.protocol import FRAME_FLAG_PAYLOAD, Message, OpticalFrames, TransferInfo
 from shared.runtime import Outputs, RuntimeConfig, Service
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -42,11 +46,20 @@ class ShipModemService(Service[ShipModemConfig]):
         super().__init__(cfg, runtime, out)
         oc = cfg.offload
         self.rx: ArqReceiver | None = None
+        self.journal_notes: list[str] = []
         if oc.enabled:
             sink: OutputSink = (
-                DirSink(Path(oc.journal_dir) / "received") if oc.journal_dir else MemorySink()
+                DirSink(Path(oc.journal_dir) / "received", oc.fsync)
+                if oc.journal_dir
+                else MemorySink()
             )
-            self.rx = ArqReceiver(oc.journal("ship_modem"), sink, oc.ack_max_ranges)
+            journal = oc.journal("ship_modem")
+            self.rx = ArqReceiver(journal, sink, oc.max_ranges)
+            scan: JournalScan | None = getattr(journal, "scan", None)
+            notes = [scan.describe()] if scan is not None and scan.describe() else []
+            self.journal_notes = notes + self.rx.replay_notes
+            for note in self.journal_notes:
+                log.warning("ship_modem: receive journal: %s", note)
         self.t_ack = -math.inf
         self.counts = {"acks_sent": 0, "frame_messages": 0}
 
@@ -54,6 +67,7 @@ class ShipModemService(Service[ShipModemConfig]):
         rx = self.rx
         if rx is None:
             return
+        t_off = self.cfg.offload.time_offset_s  # the journals' clock (OffloadConfig)
         if isinstance(msg, OpticalFrames):
             self.counts["frame_messages"] += 1
             off = 0
@@ -64,11 +78,12 @@ class ShipModemService(Service[ShipModemConfig]):
                 if flags & FRAME_FLAG_PAYLOAD:
                     data = msg.payload[off : off + n]
                     off += n
-                rx.on_frame(FrameIn(tid, idx, n, dig, ta, data), msg.t_s)
+                rx.on_frame(FrameIn(tid, idx, n, dig, ta, data), msg.t_s + t_off, deliver=False)
+            rx.deliver_all(msg.t_s + t_off)
         elif isinstance(msg, TransferInfo):
             rx.on_manifest(
                 msg.transfer_id, msg.kind, bool(msg.closed), msg.frame_bytes, msg.size_bytes,
-                msg.seed, msg.t_open_s, msg.sha256, msg.t_s,
+                msg.seed, msg.t_open_s, msg.sha256, msg.t_s + t_off,
             )
 
     def step(self, t_s: float, k: int) -> None:
@@ -78,7 +93,7 @@ class ShipModemService(Service[ShipModemConfig]):
         oc = self.cfg.offload
         due = oc.return_channel == "optical" or t_s - self.t_ack >= oc.ack_interval_s - 1e-9
         if not due or not rx.transfers:
-            rx.journal.flush()
+            rx.flush()
             return
         self.t_ack = t_s
         self.out.publish("ack", ack_message(rx.ack(), t_s))  # ack() makes the journal durable
@@ -87,4 +102,8 @@ class ShipModemService(Service[ShipModemConfig]):
     def status(self) -> dict[str, object]:
         if self.rx is None:
             return {"offload": None}
-        return {"offload": {**self.rx.counts, **self.counts}}
+        return {
+            "offload": {
+                **self.rx.counts, **self.counts, "journal_notes": list(self.journal_notes)
+            }
+        }
