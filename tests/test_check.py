@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from hil.bringup.form import Expect, check_buffers, check_topic, clock_mode
 from hil.observe.mcap import ENCODING
 from shared.bus import BusConfig, session_locators, zenoh_config
-from shared.protocol import TOPICS, AcqBuffer, ClockTick, decode
+from shared.protocol import TOPICS, AcqBuffer, ClockTick, ThrustCommand, decode
 from tests.bringup_util import REPO, device, hil_cmd, start_hil, stop, wait_run_json, wait_text
 
 multiproc = pytest.mark.multiproc
@@ -234,3 +234,20 @@ def test_check_functions_on_synthetic_streams() -> None:
     mode, epoch = clock_mode(beacons)
     assert mode == "realtime" and epoch == pytest.approx(5.0)
     assert json.dumps([c.line() for c in checks])  # every line is printable text
+
+
+def test_thrust_rate_is_an_upper_bound() -> None:
+    """A controller commands on each valid fix (docs/contracts/controller.md): fewer commands
+    than periods pass the rate check, more than one a period fail it."""
+    topic = TOPICS["thrust"]
+
+    def rate(period_s: float) -> tuple[bool | None, str]:
+        cmds = [ThrustCommand(seq=i + 1, t_s=period_s * (i + 1)) for i in range(40)]
+        items = _items([c.t_s for c in cmds], [c.encode() for c in cmds])
+        checks, _ = check_topic(topic, items, "lockstep", 2, 0.1)
+        line = next(c for c in checks if c.what.endswith("rate"))
+        return line.ok, line.reason
+
+    assert rate(0.2)[0] is True and "at most 20 Hz" in rate(0.2)[1]  # every fourth period
+    assert rate(0.05)[0] is True
+    assert rate(0.02)[0] is False  # 50 Hz: more than one command a period

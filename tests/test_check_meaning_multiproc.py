@@ -80,6 +80,8 @@ def test_device_faults_are_named_offline(
         assert res.returncode == 0, report + res.stderr
         assert "FAIL" not in report
         assert "PASS  acq bearing vs truth" in report and "PASS  acq wiring" in report
+        # Judged against the Cramer-Rao bound at the buffers' SNR, not a fixed distance.
+        assert "PASS  acq range vs truth" in report and "sigma of the CRB" in report
         assert samples["first_part_s"] is None, samples  # the twin never parts from it
         # The contract's Done rule holds for the emulated services: tick 0 included, header
         # seq = tick, t_s = tick * T_c.

@@ -14,19 +14,16 @@ import pytest
 from hil.bringup.form import Check
 from hil.bringup.meaning import (
     Observed,
-    Wiring,
-    candidate_wirings,
     check_acquisition,
     check_controller,
     check_localizer,
     check_modem,
     check_plant,
     meaning_checks,
-    permutation_effect,
-    permutation_matrix,
-    replay_service,
-    truth_of,
 )
+from hil.bringup.observed import truth_of
+from hil.bringup.twin import replay_service
+from hil.bringup.wiring import Wiring, candidate_wirings, permutation_effect, permutation_matrix
 from hil.harness.scenario import Scenario
 from services.acquisition.core import (
     DEFAULT_HYDROPHONES_M,
@@ -325,18 +322,18 @@ def test_controller_twin_and_sign_test() -> None:
     good = [m for _, m in replay_service(ControllerService, sc.controller, msgs, times, rt())]
     assert len(good) >= 50
     ok = by_name(check_controller(Observed({**msgs, "thrust": good}, sc)))
-    assert ok["ctrl vs emulated twin"].ok and "max 0 " in ok["ctrl vs emulated twin"].reason
-    assert ok["ctrl sign test"].ok
+    law = ok["ctrl vs project's law"]
+    assert law.info and law.ok is None and "max 0 " in law.reason
+    assert ok["ctrl sign test"].ok and ok["ctrl limits"].ok and ok["ctrl timing"].ok
+    assert not [c for c in ok.values() if c.ok is False], [c.line() for c in ok.values()]
     flipped: list[Message] = [
         m.replace(tau_surge_n=-m.tau_surge_n, tau_sway_n=-m.tau_sway_n)
         for m in good
         if isinstance(m, ThrustCommand)
     ]
     bad = by_name(check_controller(Observed({**msgs, "thrust": flipped}, sc)))
-    assert (
-        bad["ctrl vs emulated twin"].ok is False
-        and "parts first at" in bad["ctrl vs emulated twin"].reason
-    )
+    law = bad["ctrl vs project's law"]
+    assert law.info and "parts first at" in law.reason  # information, not the verdict
     assert bad["ctrl sign test"].ok is False and "sign error" in bad["ctrl sign test"].reason
 
 
@@ -413,11 +410,13 @@ def test_realtime_run_is_replayed_in_arrival_order() -> None:
             order.append(("thrust", n["thrust"]))
             n["thrust"] += 1
     ok = by_name(check_controller(Observed({**msgs, "thrust": list(good)}, sc, order=order)))
-    line = ok["ctrl vs emulated twin"]
-    assert line.ok and "realtime: judged on RMS" in line.reason, line
+    line = ok["ctrl vs project's law"]
+    assert line.info and "(the same commands)" in line.reason, line
     flipped: list[Message] = [m.replace(tau_surge_n=-m.tau_surge_n) for m in good]
     bad = by_name(check_controller(Observed({**msgs, "thrust": flipped}, sc, order=order)))
-    assert bad["ctrl vs emulated twin"].ok is False
+    assert "parts first at" in bad["ctrl vs project's law"].reason
+    resp = bad["ctrl response to fixes"]
+    assert resp.ok is False and "surge" in resp.reason
 
 
 def test_plant_twin_joins_mid_run_from_the_devices_first_state() -> None:

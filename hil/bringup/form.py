@@ -45,15 +45,31 @@ from shared.protocol import (
 
 @dataclass(frozen=True)
 class Check:
-    """One line of the report: ``ok`` True (PASS), False (FAIL) or None (SKIP)."""
+    """One line of the report: ``ok`` True (PASS), False (FAIL) or None (SKIP).
+
+    ``info``: a line that judges nothing (``ok`` None), printed INFO: what the device chose
+    where the contract leaves a choice, or how far it is from the project's own model.
+    """
 
     ok: bool | None
     what: str
     reason: str
+    info: bool = False
 
     def line(self) -> str:
-        word = {True: "PASS", False: "FAIL", None: "SKIP"}[self.ok]
+        word = "INFO" if self.info else {True: "PASS", False: "FAIL", None: "SKIP"}[self.ok]
         return f"{word}  {self.what:<24} {self.reason}"
+
+
+def info(what: str, reason: str) -> Check:
+    """An INFO line (judges nothing)."""
+    return Check(None, what, reason, info=True)
+
+
+RATE_AT_MOST = frozenset({"thrust"})
+"""Topics whose nominal rate is the most they may carry, not what they must: a controller
+commands on each valid fix (or every tick), so with fixes lost its rate is lower
+(docs/contracts/controller.md); a rate above the nominal one still fails."""
 
 
 @dataclass(frozen=True)
@@ -162,9 +178,15 @@ def _check_rate(
             None, f"{key} rate", f"{len(times)} messages: too few to measure (listen longer)"
         )
     rate = (len(times) - 1) / (times[-1] - times[0])
-    err = abs(rate - topic.rate_hz) / topic.rate_hz
+    err = (rate - topic.rate_hz) / topic.rate_hz
+    if topic.name in RATE_AT_MOST:
+        text = (
+            f"{rate:.2f} Hz ({basis}), at most {topic.rate_hz:g} Hz + {100 * tolerance:.0f} % "
+            "(one a period at most; fewer when fixes are invalid)"
+        )
+        return Check(err <= tolerance, f"{key} rate", text)
     text = f"{rate:.2f} Hz ({basis}), nominal {topic.rate_hz:g} Hz ± {100 * tolerance:.0f} %"
-    return Check(err <= tolerance, f"{key} rate", text)
+    return Check(abs(err) <= tolerance, f"{key} rate", text)
 
 
 def _check_seq(key: str, seqs: list[int]) -> Check:
@@ -320,7 +342,24 @@ def check_dones(dones: list[tuple[float, bytes]], name: str) -> Check:
         ca, cb = a.counts(), b.counts()
         if any(cb.get(k, 0) < v for k, v in ca.items()):
             return Check(False, "done", f"put counts went down at tick {b.tick}")
-    return Check(True, "done", f"ticks {ticks[0]} .. {ticks[-1]}, counts non-decreasing")
+    return Check(
+        True,
+        "done",
+        f"ticks {ticks[0]} .. {ticks[-1]}, counts non-decreasing; header seq {_done_seq_rule(ds)}"
+        " (the contract leaves the numbering of a Done's seq to the device)",
+    )
+
+
+def _done_seq_rule(ds: list[Done]) -> str:
+    """How a service numbers its Dones' header ``seq``, in words (a choice of the device)."""
+    if all(d.seq == d.tick for d in ds):
+        return "= tick (from 0, as the emulated services)"
+    if all(d.seq == d.tick + 1 for d in ds):
+        return "= tick + 1 (from 1, as its data topics)"
+    seqs = [d.seq for d in ds]
+    if all(b == a + 1 for a, b in itertools.pairwise(seqs)):
+        return f"consecutive from {seqs[0]}"
+    return f"{seqs[0]} .. {seqs[-1]}, not consecutive"
 
 
 def expect_from_run(run_dir: Path | None, base: Expect) -> Expect:

@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.bringup.meaning import CONTROLLER_FIELDS, MODEM_FIELDS, PLANT_FIELDS
+from hil.bringup.ctrl_meaning import CONTROLLER_FIELDS
+from hil.bringup.meaning import MODEM_FIELDS, PLANT_FIELDS
 from hil.harness.options import RunOptions
 from services.registry import service_class
 from shared.bus import Bus, BusConfig, TopicPublisher, query_json, zenoh_config

@@ -24,11 +24,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "every message decodes, rates within tolerance, sequence numbers and timestamps "
             "monotonic without gaps, and for acquisition buffers the shape, sample rate and "
             "window continuity. Then check what the numbers mean against the run's truth: "
-            "acquisition buffers localised and compared with the true bearing (a wrong channel "
-            "order or polarity is named), time offset, level and SNR; localizer fixes' bias and "
-            "spread; controller, plant and modem against their emulated twin fed the same "
-            "inputs. With --recording, the same checks on an MCAP file, on its header times. "
-            "Prints PASS/FAIL per check; exits 1 on any FAIL."
+            "acquisition buffers localised and compared with the true bearing and range (a wrong "
+            "channel order, a polarity, a sign or a scale error such as a wrong sound speed is "
+            "named), time offset, level and SNR, bias and spread against the Cramer-Rao bound; "
+            "localizer fixes' bias and spread against the same bound; the controller against "
+            "its contract (limits, timing, sign and stiffness, SAFE braking), with its distance "
+            "from the project's PD law as INFO; plant and modem against their emulated twin fed "
+            "the same inputs (docs/contracts/). With --recording, the same checks on an MCAP "
+            "file, on its header times. Prints PASS/FAIL/SKIP/INFO per check; exits 1 on any "
+            "FAIL."
         ),
     )
     p.add_argument("name", choices=SERVICES, help="the service the device claims to be")
@@ -62,10 +66,12 @@ def _report(name: str, checks: list[Check]) -> int:
         print(c.line())
     failed = [c for c in checks if c.ok is False]
     passed = sum(1 for c in checks if c.ok)
+    infos = sum(1 for c in checks if c.info)
     verdict = "FAIL" if failed else "PASS"
     print(
         f"check {name}: {verdict} ({passed} passed, {len(failed)} failed, "
-        f"{len(checks) - passed - len(failed)} skipped)"
+        f"{len(checks) - passed - len(failed) - infos} skipped"
+        + (f", {infos} for information)" if infos else ")")
     )
     return 1 if failed else 0
 
