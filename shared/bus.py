@@ -10,7 +10,11 @@ Every service and the launcher talk through :class:`Bus`. It
   thread (the launcher and the tools: :meth:`Bus.subscribe`); rejects are counted per reason;
 * declares the service's liveliness token and answers its status query as JSON;
 * passes every outgoing message through the topic's :class:`~shared.faults.Impairment` (if
-  any), so fault injection needs no code in the services.
+  any), so fault injection needs no code in the services;
+* with a run's keys (:class:`~shared.security.RunAuth`, from the environment the launcher
+  gives its children), signs every put and control query with a MAC in the Zenoh attachment
+  and refuses what arrives without a valid one before any handler sees it (docs/protocol.md,
+  "Message authentication"); the payload bytes are unchanged.
 """
 
 from __future__ import annotations
@@ -35,7 +39,14 @@ from shared.protocol import (
     alive_key,
     status_key,
 )
-from shared.security import SecurityConfig, insecure_endpoints, tls_settings
+from shared.security import (
+    RUN_KEY_FILE_ENV,
+    RunAuth,
+    SecurityConfig,
+    auth_from_environ,
+    insecure_endpoints,
+    tls_settings,
+)
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +201,8 @@ class Counters:
     rejected: Counter[str] = field(default_factory=Counter)
     reject_reasons: Counter[str] = field(default_factory=Counter)
     untrusted: Counter[str] = field(default_factory=Counter)
+    # Messages accepted without a MAC from an external device that has no key.
+    unauthenticated: Counter[str] = field(default_factory=Counter)
     deadline_misses: int = 0
     last_reject: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -209,6 +222,12 @@ class Counters:
             "untrusted": sum(self.untrusted.values()),
             "untrusted_by_topic": dict(self.untrusted),
             "deadline_misses": self.deadline_misses,
+            # Only when there were some: the answer of a run without them is unchanged.
+            **(
+                {"unauthenticated_by_topic": dict(self.unauthenticated)}
+                if self.unauthenticated
+                else {}
+            ),
             **self.extra,
         }
 
@@ -237,8 +256,13 @@ class TopicPublisher:
         return stamped
 
     def put_raw(self, payload: bytes) -> None:
-        """Send bytes as they are (used by the fault layer and by tests)."""
-        self._pub.put(payload)
+        """Send bytes as they are (used by the fault layer and by tests), with the bus's MAC
+        attachment when it has a key."""
+        att = self._bus.attachment(self.key, payload)
+        if att is None:
+            self._pub.put(payload)
+        else:
+            self._pub.put(payload, attachment=att)
         self.put_count += 1
         self._bus.counters.published[self.topic.name] += 1
 
@@ -287,6 +311,15 @@ class Bus:
         self.next_due: Callable[[], float | None] | None = None
         self.fault_status: Callable[[], dict[str, Any]] | None = None
         self.now_s: float | None = None
+        # The run's MAC keys (None: sign nothing, check nothing), and what to do with a
+        # message refused for want of a valid MAC: ``refused(counted_as, code)`` (default:
+        # :meth:`reject`; the launcher counts its own in its guard).
+        self.auth: RunAuth | None = environ_auth()
+        self.refused: Callable[[str, str], None] = self.reject
+        self._base = f"{cfg.prefix}/{cfg.vehicle}/"
+        # Keys on which a valid MAC has been seen: an external device that signs (it was given
+        # its key) is no longer taken at its word unsigned there.
+        self._signed: set[str] = set()
 
     # -- keys ---------------------------------------------------------------------------------
     def key(self, suffix: str) -> str:
@@ -314,7 +347,35 @@ class Bus:
             pub = self._raw_publishers[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-        pub.put(payload)
+        att = self.attachment(key, payload)
+        if att is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=att)
+
+    # -- authentication -----------------------------------------------------------------------
+    def attachment(self, key: str, payload: bytes) -> bytes | None:
+        """The MAC attachment of ``payload`` put by this bus on ``key`` (None without keys)."""
+        return None if self.auth is None else self.auth.sign(self.name, key, payload)
+
+    def admit(self, key: str, payload: bytes, att: bytes | None) -> bool:
+        """Whether a received message may be used: True with a valid MAC, on a key the run
+        does not authenticate, or without a MAC from an external device allowed to omit it
+        (then counted as unauthenticated) as long as no signed message came on that key; else
+        it is refused and counted (``unattributed``)."""
+        if self.auth is None or not self.auth.verifies or not key.startswith(self._base):
+            return True
+        verdict, name = self.auth.check(key, key[len(self._base) :], payload, att)
+        if verdict == "ok":
+            self._signed.add(name)
+        elif verdict == "unsigned" and name in self._signed:
+            verdict = "refused"  # that device signs: an unsigned one is a stranger's
+        if verdict == "refused":
+            self.refused(name, "unattributed")
+            return False
+        if verdict == "unsigned":
+            self.counters.unauthenticated[name] += 1
+        return True
 
     # -- receiving ----------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str, inbox: Inbox | None = None) -> None:
@@ -327,7 +388,9 @@ class Bus:
         put = target.put
 
         def on_sample(sample: zenoh.Sample) -> None:
-            put((tag, sample.payload.to_bytes()))
+            payload = sample.payload.to_bytes()
+            if self.admit(str(sample.key_expr), payload, _attachment(sample)):
+                put((tag, payload))
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
 
@@ -344,7 +407,9 @@ class Bus:
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
-            handler(tag, sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            if self.admit(str(sample.key_expr), payload, _attachment(sample)):
+                handler(tag, payload)
 
         cb = zenoh.handlers.Callback(on_sample, indirect=False)
         self._subs.append(self.session.declare_subscriber(key, cb))
@@ -376,8 +441,21 @@ class Bus:
         query.reply(query.key_expr, json.dumps(self.status()).encode())
 
     def serve(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
-        """Answer queries on ``key`` with ``handler`` (runs on a Zenoh thread: keep it short)."""
-        self._queryables.append(self.session.declare_queryable(key, handler))
+        """Answer queries on ``key`` with ``handler`` (runs on a Zenoh thread: keep it short).
+
+        A control endpoint: with the run's keys, a query without a valid MAC (from the harness
+        or an enrolled tool) is refused, counted and answered with an error only."""
+
+        def guarded(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            att = query.attachment.to_bytes() if query.attachment is not None else None
+            if self.admit(str(query.key_expr), payload, att):
+                handler(query)
+                return
+            refusal = {"service": self.name, "error": "refused: no valid MAC (docs/security.md)"}
+            query.reply(query.key_expr, json.dumps(refusal).encode())
+
+        self._queryables.append(self.session.declare_queryable(key, guarded))
 
     # -- rejects ------------------------------------------------------------------------------
     def reject(self, topic: str, code: str, detail: str = "") -> None:
@@ -420,9 +498,14 @@ class Bus:
 
 
 def query_json(
-    session: zenoh.Session, key: str, timeout_s: float = 2.0, payload: bytes | None = None
+    session: zenoh.Session,
+    key: str,
+    timeout_s: float = 2.0,
+    payload: bytes | None = None,
+    attachment: bytes | None = None,
 ) -> list[dict[str, Any]]:
-    """Ask every queryable on ``key`` and return all JSON replies.
+    """Ask every queryable on ``key`` and return all JSON replies (``attachment``: a MAC,
+    for a control endpoint of a run with keys).
 
     Replies are not consolidated (several services may answer on one key); errors and
     non-JSON replies are skipped.
@@ -434,6 +517,7 @@ def query_json(
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         timeout=timeout_s,
+        attachment=attachment,
     )
     for reply in replies:
         if reply.ok is None:
@@ -445,3 +529,19 @@ def query_json(
         if isinstance(value, dict):
             out.append(value)
     return out
+
+
+def _attachment(sample: zenoh.Sample) -> bytes | None:
+    att = sample.attachment
+    return None if att is None else att.to_bytes()
+
+
+def environ_auth() -> RunAuth | None:
+    """The run's keys the launcher handed this process in its environment
+    (:func:`shared.security.auth_from_environ`), None without any."""
+    path = os.environ.get(RUN_KEY_FILE_ENV)
+    text = None
+    if path:
+        with open(path, encoding="ascii") as f:
+            text = f.read()
+    return auth_from_environ(os.environ, text)

@@ -81,6 +81,8 @@ REJECT_CODES: tuple[str, ...] = (
     "track_future",
     "seq_window",
     "flood",
+    # no valid MAC in a run with keys (docs/protocol.md, "Message authentication")
+    "unattributed",
     "other",
 )
 """Every reason a received message is refused; status counters use these keys only."""

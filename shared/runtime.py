@@ -53,6 +53,7 @@ from shared.plausibility import (
 )
 from shared.protocol import (
     TOPICS,
+    TOPICS_BY_ID,
     ClockTick,
     DecodeError,
     Done,
@@ -293,6 +294,21 @@ class LockstepBarrier:
                         return False  # its data is still on the way
         return True
 
+    def waiting_for(self) -> dict[str, int]:
+        """Per input topic whose messages have not all come, the count the upstreams' dones
+        claim (empty when nothing is missing). Answered in the status, so that the harness
+        can tell a stall on data that was never put (a done whose counts lie) from a slow
+        service (hil/trust/guard.py, :func:`~hil.trust.guard.count_lies`)."""
+        out: dict[str, int] = {}
+        for d in list(self.dones.values()):
+            if d is None:
+                continue
+            for tid, count in d.counts().items():
+                if self.taken.get(tid, count) < count:
+                    name = TOPICS_BY_ID[tid].name
+                    out[name] = max(out.get(name, 0), count)
+        return out
+
     def stepped_to(self, k: int) -> None:
         """Tick ``k`` has been stepped: record it and forget what was taken beyond the dones'
         counts (:meth:`_clamp_taken`)."""
@@ -456,6 +472,9 @@ class Runner:
                 self._now() if self.runtime.clock == "realtime" and self.epoch is not None else None
             ),
             **self.service.status(),
+            # Only while some input is missing: the answer of a service that waits for
+            # nothing is unchanged.
+            **({"waiting_for": waiting} if (waiting := self.barrier.waiting_for()) else {}),
         }
 
     # -- dispatch -----------------------------------------------------------------------------

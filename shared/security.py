@@ -20,11 +20,15 @@ link to each other directly, so the router alone would not see their traffic). A
 dropped silently by the receiver; it never reaches the recorder, the metrics or a service.
 
 This module is pure (no Zenoh, no files): :func:`access_control` returns the JSON-able
-``access_control`` section, :func:`tls_settings` the ``transport/link/tls`` entries.
+``access_control`` section, :func:`tls_settings` the ``transport/link/tls`` entries, and
+:class:`RunAuth` signs and checks the MAC attachments that attribute a run's own messages
+without TLS (docs/protocol.md, "Message authentication").
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -387,3 +391,153 @@ def policy_table(roles: Iterable[Role]) -> str:
         answers = cell(tuple(dict.fromkeys((*r.answer, *r.token))))
         lines.append(f"| `{r.name}` | {cell(r.put)} | {cell(r.subscribe)} | {answers} |")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Message authentication without TLS (docs/protocol.md, "Message authentication")
+
+MAC_MAGIC = b"M1"
+"""First bytes of a MAC attachment (layout version 1)."""
+
+MAC_BYTES = 16
+"""Length of the truncated HMAC-SHA256 tag."""
+
+RUN_KEY_ENV = "HIL_RUN_KEY"
+"""Environment variable through which the launcher hands each child the run's secret (hex)."""
+
+RUN_KEY_FILE_ENV = "HIL_RUN_KEY_FILE"
+"""Environment variable naming a file with one sender's own key (hex): a device's, or a
+tool's (``hil run --external NAME`` writes NAME's, docs/bringup.md)."""
+
+RUN_UNSIGNED_ENV = "HIL_RUN_UNSIGNED"
+"""Comma-separated senders whose messages may come without a MAC (external devices that were
+not given a key); they are accepted on their own keys and counted as ``unauthenticated``."""
+
+TOOL = "tool"
+"""The sender name of the run's tools (``hil fault``) on ``control/*``."""
+
+
+def sender_key(secret: bytes, sender: str) -> bytes:
+    """The MAC key of ``sender``, derived from the run's ``secret`` (HMAC-SHA256 of the
+    sender's name): a device can be given its own key without the run's secret."""
+    return hmac.new(secret, b"hil-run-key\x00" + sender.encode(), hashlib.sha256).digest()
+
+
+def mac_tag(key: bytes, key_expr: str, payload: bytes) -> bytes:
+    """The 16-byte tag of ``payload`` put on ``key_expr``: HMAC-SHA256 over the key
+    expression, a zero byte and the payload, truncated."""
+    return hmac.new(key, key_expr.encode() + b"\x00" + payload, hashlib.sha256).digest()[:MAC_BYTES]
+
+
+def mac_attachment(key: bytes, sender: str, key_expr: str, payload: bytes) -> bytes:
+    """``M1``, the sender's name length (1 byte), its name (ASCII), then the tag."""
+    name = sender.encode()
+    return MAC_MAGIC + bytes([len(name)]) + name + mac_tag(key, key_expr, payload)
+
+
+def parse_attachment(att: bytes) -> tuple[str, bytes] | None:
+    """(sender, tag) of a MAC attachment, or None when ``att`` is not one."""
+    if len(att) < 3 + MAC_BYTES or att[:2] != MAC_MAGIC:
+        return None
+    n = att[2]
+    if len(att) != 3 + n + MAC_BYTES:
+        return None
+    try:
+        return att[3 : 3 + n].decode("ascii"), att[3 + n :]
+    except UnicodeDecodeError:
+        return None
+
+
+def expected_senders(suffix: str) -> tuple[str, frozenset[str]] | None:
+    """Who may put on a key (after ``PREFIX/VEHICLE/``), and the name its refusals are counted
+    under: ``clock/tick`` the harness (``tick``), ``clock/done/NAME`` NAME or the harness (its
+    proxy dones, ``done/NAME``), a topic its publisher (the topic's name), ``control/WHAT``
+    the harness and the tools. None: a key the run does not authenticate (a topic put by an
+    application, status answers)."""
+    if suffix == TOPICS["tick"].suffix:
+        return "tick", frozenset({HARNESS})
+    if suffix.startswith("clock/done/"):
+        name = suffix[len("clock/done/") :]
+        return f"done/{name}", frozenset({name, HARNESS})
+    if suffix.startswith("control/"):
+        return suffix, frozenset({HARNESS, TOOL})
+    topic = _TOPIC_BY_SUFFIX.get(suffix)
+    if topic is None or topic.publisher not in SERVICES:
+        return None
+    return topic.name, frozenset({topic.publisher})
+
+
+_TOPIC_BY_SUFFIX = {t.suffix: t for t in TOPICS.values()}
+
+
+@dataclass(frozen=True)
+class RunAuth:
+    """One process's MAC keys (docs/protocol.md, "Message authentication").
+
+    ``secret``: the run's secret (the launcher and its services: every sender's key can be
+    derived, so they sign as themselves and verify everyone); ``own``: only one sender's key
+    (a device or a tool: it signs as that sender and verifies nothing); ``unsigned``: senders
+    whose messages without a MAC are accepted (external devices without a key).
+    """
+
+    secret: bytes = b""
+    own: tuple[str, bytes] | None = None
+    unsigned: frozenset[str] = frozenset()
+
+    def key_of(self, sender: str) -> bytes | None:
+        if self.secret:
+            return sender_key(self.secret, sender)
+        if self.own is not None and self.own[0] == sender:
+            return self.own[1]
+        return None
+
+    @property
+    def verifies(self) -> bool:
+        """True when this process checks the MACs of what it receives (it holds the secret)."""
+        return bool(self.secret)
+
+    def sign(self, sender: str, key_expr: str, payload: bytes) -> bytes | None:
+        """The attachment of a message ``sender`` puts, None when it has no key."""
+        key = self.key_of(sender)
+        return None if key is None else mac_attachment(key, sender, key_expr, payload)
+
+    def check(
+        self, key_expr: str, suffix: str, payload: bytes, att: bytes | None
+    ) -> tuple[str, str]:
+        """Judge a received message: (verdict, counted-as name). Verdicts: ``open`` (a key
+        not authenticated, or a process that cannot verify), ``ok`` (a valid MAC from an
+        expected sender), ``unsigned`` (no MAC from an expected sender allowed to omit it:
+        use it, count it as unauthenticated) and ``refused`` (anything else)."""
+        who = expected_senders(suffix)
+        if who is None or not self.verifies:
+            return "open", ""
+        name, senders = who
+        parsed = None if att is None else parse_attachment(att)
+        if parsed is None:
+            allowed = att is None and not senders.isdisjoint(self.unsigned)
+            return ("unsigned" if allowed else "refused"), name
+        sender, tag = parsed
+        if sender not in senders:
+            return "refused", name
+        good = hmac.compare_digest(tag, mac_tag(sender_key(self.secret, sender), key_expr, payload))
+        return ("ok" if good else "refused"), name
+
+
+def auth_from_environ(environ: Mapping[str, str], key_file_text: str | None) -> RunAuth | None:
+    """The :class:`RunAuth` a process's environment describes (``HIL_RUN_KEY``, the text of
+    the file ``HIL_RUN_KEY_FILE`` names, ``HIL_RUN_UNSIGNED``), None without any."""
+    unsigned = frozenset(n for n in environ.get(RUN_UNSIGNED_ENV, "").split(",") if n)
+    secret_hex = environ.get(RUN_KEY_ENV, "")
+    if secret_hex:
+        return RunAuth(secret=bytes.fromhex(secret_hex), unsigned=unsigned)
+    if key_file_text:
+        return parse_key_file(key_file_text)
+    return None
+
+
+def parse_key_file(text: str) -> RunAuth:
+    """A key file: one line ``SENDER HEXKEY`` (``hil run`` writes them, docs/bringup.md)."""
+    parts = text.split()
+    if len(parts) != 2:
+        raise ValueError("a run key file holds one line: SENDER HEXKEY")
+    return RunAuth(own=(parts[0], bytes.fromhex(parts[1])))

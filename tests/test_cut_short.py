@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -79,3 +80,60 @@ def test_a_device_that_never_comes_leaves_metrics_marked_incomplete(
     m = _read(out / "metrics.json")
     assert m["complete"] is False and "localizer" in str(m["reason"])
     assert _read(out / "run.json")["finished"] is True
+
+
+@pytest.mark.multiproc
+def test_a_run_cut_short_keeps_its_untrusted_counts(tmp_path: Path, no_orphans: None) -> None:
+    """Forged dones refused during a run that SIGTERM then cuts short: metrics.json says
+    ``complete: false`` and still counts them, with each service's rejects (issue 21)."""
+    import zenoh
+
+    from shared.bus import BusConfig, zenoh_config
+    from shared.protocol import TOPICS, Done, done_key
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "nominal", "--duration", "60", "--out", str(out)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    forged = Done(
+        seq=3, t_s=0.15, tick=3, n_topics=1,
+        topic_ids=np.array([TOPICS["auv_truth"].id], np.uint32),
+        put_counts=np.array([4], np.uint32),
+    ).encode()  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (out / "run.json").exists():
+            time.sleep(0.1)
+        locator = str(_read(out / "run.json")["locator"])
+        cfg = BusConfig(mode="client", connect=(locator,))
+        s = zenoh.open(zenoh_config(cfg))
+        ticking = threading.Event()
+        sub = s.declare_subscriber(TOPICS["tick"].key("hil", "auv1"), lambda _s: ticking.set())
+        try:
+            assert ticking.wait(90), "the clock never started"
+            sub.undeclare()
+            for _ in range(3):
+                s.put(done_key("hil", "auv1", "plant"), forged)
+            time.sleep(0.5)
+        finally:
+            s.close()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143, err
+    m = _read(out / "metrics.json")
+    assert m["complete"] is False and "SIGTERM" in str(m["reason"])
+    u = m["untrusted"]
+    assert isinstance(u, dict)
+    # The plant's four readers and the harness refused each of the three.
+    assert u.get("done/plant", 0) == 3 * 5, u
+    assert m["untrusted_total"] == sum(u.values())
+    services = m["services"]
+    assert isinstance(services, list) and len(services) == 7
+    plant_readers = [s for s in services if s["name"] in ("acquisition", "localizer")]
+    assert all(s["reject_reasons"].get("unattributed", 0) == 3 for s in plant_readers), services
+    assert "faults" in m

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil.commands.common import tool_auth_of
 from hil.harness.launcher import run_scenario
 from hil.harness.options import RunOptions
 from hil.harness.scenario import Scenario, load_scenario
@@ -147,27 +148,33 @@ def test_hil_fault_changes_a_running_emulation(tmp_path: Path, no_orphans: None)
     replies: dict[str, list[dict[str, Any]]] = {}
 
     def fix_counts(locator: str) -> dict[str, Any]:
-        listing = request(locator, "hil", "auv1", {"op": "list"})
+        listing = request(locator, "hil", "auv1", {"op": "list"}, own=own[0])
         replies["list"] = listing
         loc = [r for r in listing if r.get("service") == "localizer"]
         return loc[0]["topics"]["fix"]["counts"] if loc else {}
 
+    own: list[tuple[str, bytes] | None] = []
+
     def on_ready(locator: str) -> None:
         info = json.loads((out / "run.json").read_text())
         assert info["locator"] == locator
+        own.append(tool_auth_of(info))  # the run's control answers only its own tools
         # Before the clock starts, so the loss begins at t = 5 s of simulated time.
         replies["set"] = request(
             locator,
             "hil",
             "auv1",
             {"op": "set", "topic": "fix", "impairment": {"t_from_s": 5.0, "drop_p": 1.0}},
+            own=own[0],
         )
 
         def later() -> None:
             deadline = time.monotonic() + 60.0
             while fix_counts(locator).get("dropped", 0) < 20 and time.monotonic() < deadline:
                 time.sleep(0.1)  # at least 1 s of lost fixes: longer than the watchdog
-            replies["clear"] = request(locator, "hil", "auv1", {"op": "clear", "topic": "fix"})
+            replies["clear"] = request(
+                locator, "hil", "auv1", {"op": "clear", "topic": "fix"}, own=own[0]
+            )
 
         threading.Thread(target=later, daemon=True).start()
 

@@ -435,3 +435,37 @@ def test_hil_run_secure_record_joins_with_the_record_identity(
         t = TOPICS[topic]
         n = services[t.publisher]["published"]
         assert len(rec.by_suffix(t.suffix)) == n > 0, topic
+
+
+def test_the_controllers_own_certificate_cannot_forge_its_done(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    """A session holding the controller's certificate (issue 21: it stalled every secure run
+    with one Done(k+1) whose thrust count was 5 ahead) has no run secret: its Dones carry no
+    valid MAC, are refused by the plant and the harness and counted, and the series is the
+    clean secure run's byte for byte."""
+    from tests.test_forged_lockstep import FORGE_AT, controller_done_forger
+
+    clean, _ = _secure_run(tmp_path / "clean", None)
+    out = tmp_path / "attacked"
+    forgers = []
+
+    def start(locator: str) -> None:
+        keys = Path(json.loads((out / "run.json").read_text())["keys"])
+        forger = controller_done_forger(_sec(keys, "controller"))
+        forgers.append(forger)
+        forger.start(locator)
+
+    sc = scenario("nominal", duration_s=4.0, seed=5)
+    opts = RunOptions(out_dir=out, progress=False, secure=True, on_ready=start)
+    try:
+        rec = run_scenario(sc, opts)
+    finally:
+        for f in forgers:
+            f.close()
+    doc, series = metrics_document(sc, rec)
+    write_series_csv(out / "series.csv", series)
+    assert forgers and forgers[0].sent == list(FORGE_AT)
+    assert doc["complete"] is True
+    assert (out / "series.csv").read_bytes() == clean
+    assert doc["untrusted"].get("done/controller", 0) == 2 * len(FORGE_AT), doc["untrusted"]

@@ -174,7 +174,8 @@ def test_forged_track_and_out_of_window_messages_are_refused(
     u = doc["untrusted"]
     assert u.get("auv_truth", 0) >= 4, u  # acquisition, modem and the harness, both forgeries
     assert u.get("thrust", 0) >= 1 and u.get("buffer", 0) >= 1, u
-    assert rec.statuses["localizer"]["reject_reasons"].get("seq_window", 0) >= 1
+    # Refused for want of the run's MAC before any plausibility check (issue 21).
+    assert rec.statuses["localizer"]["reject_reasons"].get("unattributed", 0) >= 1
     # The run is not derailed: the AUV ends where the clean run's AUV ends.
     sa, sb = build_series(rec.messages), build_series(clean.messages)
     assert abs(sa["auv_x_m"][-1] - sb["auv_x_m"][-1]) < 0.05
@@ -199,7 +200,8 @@ def test_reject_reasons_stay_bounded_under_many_distinct_bad_values(
     assert intruder.fired.is_set() and not intruder.error
     st = rec.statuses["plant"]
     assert st["rejected_by_topic"].get("thrust", 0) >= 1000, st["rejected_by_topic"]
-    assert set(st["reject_reasons"]) <= {"malformed", "seq_window", "future_dated", "flood"}
+    allowed = {"malformed", "seq_window", "future_dated", "flood", "unattributed"}
+    assert set(st["reject_reasons"]) <= allowed
     assert len(st["last_reject"]) < 40
 
 

@@ -109,3 +109,49 @@ def seed_number(text: str) -> int:
             "an unsigned 64-bit field)"
         )
     return seed
+
+
+def tool_auth_of(info: dict[str, object]) -> tuple[str, bytes] | None:
+    """The tools' own MAC key of the run ``info`` describes (its ``OUT/run.json``): the key
+    file ``run_keys.tool`` names, in the run's private folder. None when the run has none
+    (an older run, or ``--connect`` without a run folder). Raises ValueError for a key file
+    that cannot be read."""
+    from shared.security import parse_key_file
+
+    keys = info.get("run_keys")
+    path = keys.get("tool") if isinstance(keys, dict) else None
+    if not isinstance(path, str):
+        return None
+    try:
+        text = Path(path).read_text(encoding="ascii")
+    except OSError as exc:
+        raise ValueError(f"cannot read the run's tool key {path}: {exc}") from None
+    auth = parse_key_file(text)
+    return auth.own
+
+
+def signed_query(
+    locator: str,
+    key: str,
+    payload: bytes,
+    own: tuple[str, bytes] | None,
+    timeout_s: float,
+    security: SecurityConfig | None = None,
+) -> list[dict[str, object]]:
+    """Query a run's control endpoint ``key`` with ``payload``, signed with the tool's key
+    ``own`` (docs/protocol.md, "Message authentication"); every JSON answer."""
+    import zenoh
+
+    from shared.bus import BusConfig, query_json, zenoh_config
+    from shared.security import RunAuth
+
+    att = None if own is None else RunAuth(own=own).sign(own[0], key, payload)
+    cfg = BusConfig(mode="client", connect=(locator,), security=security)
+    try:
+        session = zenoh.open(zenoh_config(cfg))
+    except Exception as exc:  # zenoh raises its own error type when nobody listens
+        raise ValueError(f"cannot connect to {locator}: {exc}") from exc
+    try:
+        return list(query_json(session, key, timeout_s, payload=payload, attachment=att))
+    finally:
+        session.close()

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.commands import COMMANDS
-from hil.commands.common import say_identity
+from hil.commands.common import say_identity, signed_query, tool_auth_of
 
 DEFAULT_IDENTITY = "fault"
 """The identity ``hil fault`` acts as in a secure run unless ``--identity`` names another."""
@@ -90,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.observe.fault import FaultCommandError, locate, parse_assignments, render, request
     from shared.config import ConfigError, from_mapping
     from shared.faults import Impairment, topic_name
+    from shared.protocol import control_key
     from shared.security import as_tls
 
     op = args.fault_op
@@ -109,14 +110,24 @@ def run(args: argparse.Namespace) -> int:
         info = read_run_json(args.run) if args.run is not None else {}
         security = target_security(info, args.keys, args.identity or DEFAULT_IDENTITY)
         who = say_identity("fault", security, args.identity, DEFAULT_IDENTITY)
-        replies = request(
-            as_tls(locator) if security is not None else locator,
-            args.prefix or prefix or "hil",
-            args.vehicle or vehicle or "auv1",
-            req,
-            args.timeout,
-            security,
-        )
+        endpoint = as_tls(locator) if security is not None else locator
+        own = tool_auth_of(info)
+        if own is None:
+            replies = request(
+                endpoint,
+                args.prefix or prefix or "hil",
+                args.vehicle or vehicle or "auv1",
+                req,
+                args.timeout,
+                security,
+            )
+        else:  # the run's control endpoints answer only its own tools (docs/security.md)
+            key = control_key(args.prefix or prefix or "hil", args.vehicle or vehicle or "auv1",
+                              "faults")  # fmt: skip
+            answers = signed_query(
+                endpoint, key, json.dumps(req).encode(), own, args.timeout, security
+            )
+            replies = sorted(answers, key=lambda r: str(r.get("service", "")))
     except (ValueError, ConfigError, FaultCommandError, JoinError) as exc:
         print(f"hil fault: {exc}", file=sys.stderr)
         return 2

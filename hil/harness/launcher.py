@@ -32,12 +32,13 @@ from hil.harness.options import Progress, RunError, RunOptions
 from hil.harness.realtime import run_realtime
 from hil.harness.router import Router
 from hil.harness.run_dir import dump_json, log_tail
-from hil.harness.run_record import RunRecord
+from hil.harness.run_record import RunRecord, attach_partial
 from hil.harness.scenario import Scenario
 from hil.harness.spawner import Spawner, check_groups, lease_s
-from hil.harness.status import collect_status, wait_mesh
+from hil.harness.status import collect_status, query_status, wait_mesh
 from hil.harness.supervision import Supervision
-from hil.trust.guard import HarnessGuard
+from hil.trust.guard import HarnessGuard, count_lies
+from hil.trust.run_keys import RunSecret
 from shared.bus import BusConfig
 from shared.names import SERVICES
 
@@ -66,10 +67,13 @@ class Launcher:
             self._not_alive,
             lambda name: log_tail(opts.out_dir, name),
             self.progress,
+            self._count_lies,
         )
         self.collector = Collector(self.guard, self._present_s)
         self.router: Router | None = None
         self.spawner = Spawner(scenario, opts, self.groups, self._identity)
+        self.run_secret: RunSecret | None = None
+        self.supervision: Supervision | None = None
 
     # -- the pieces' glue ---------------------------------------------------------------------
     def _present_s(self) -> float | None:
@@ -78,6 +82,19 @@ class Launcher:
         if self.sc.clock == "lockstep":
             return self.clock.present_s()
         return None if self._epoch is None else time.monotonic() - self._epoch
+
+    def _count_lies(self, pending: list[str]) -> list[str]:
+        """The false done counts ``pending`` wait on (hil/trust/guard.py, ``count_lies``):
+        every service's status against what the harness itself took in."""
+        assert self.router is not None
+        session = self.router.bus.session
+        statuses: dict[str, dict[str, Any]] = {}
+        for name in SERVICES:
+            for st in query_status(session, self.opts.prefix, self.opts.vehicle, name, 0.5):
+                statuses[name] = st
+        refused = self.guard.untrusted_by_topic()
+        arrived = {t: len(p) + refused.get(t, 0) for t, p in self.collector.recorded.items()}
+        return count_lies(pending, statuses, arrived)
 
     def _not_alive(self, names: Any) -> list[str]:
         assert self.router is not None
@@ -117,6 +134,11 @@ class Launcher:
             lease_s=lease_s(self.sc),
         )
         router = Router(self._identity(cfg, "harness"))
+        # The run's MACs (hil/trust/run_keys.py): the harness signs its ticks, proxy dones and
+        # control queries, and refuses what no process of the run sent, counted in its guard.
+        assert self.run_secret is not None
+        router.bus.auth = self.run_secret.auth()
+        router.bus.refused = self.guard.refuse
         # Recorded messages and dones are taken in on Zenoh's thread (no thread to wake per
         # message); in lockstep the last done of a tick issues the next one from there.
         self.collector.subscribe(router.bus, self.opts.prefix, self.opts.vehicle)
@@ -155,8 +177,13 @@ class Launcher:
                 "external": list(self.opts.external),
                 "pid": os.getpid(),
                 **self._secure_info(),
+                **(self.run_secret.run_json() if self.run_secret is not None else {}),
             },
         )
+        if self.run_secret is not None:
+            for name in self.opts.external:
+                path = self.run_secret.private / f"{name}.key"
+                self.progress(f"{name}'s run key (docs/bringup.md): {path}")
         self.spawner.spawn_all(locator, 0.0)
         self.progress(
             f"started {len(self.spawner.procs)} services ({self.sc.clock} clock) on {locator}"
@@ -208,10 +235,12 @@ class Launcher:
         # The offload journals of an earlier run in this directory are not this run's.
         shutil.rmtree(self.opts.out_dir / "offload", ignore_errors=True)
         try:
+            self.run_secret = RunSecret(self.opts.external)
+            self.spawner.extra_env = self.run_secret.child_env()
             if self.opts.secure:
                 self._prepare_security()
             router = self.router = self._open_router()
-            supervision = Supervision(
+            supervision = self.supervision = Supervision(
                 self.sc, self.opts, self.spawner, router, self.board, self.collector,
                 self.progress,
             )  # fmt: skip
@@ -230,8 +259,13 @@ class Launcher:
             pids = {n: p.pid for n, p in self.spawner.procs.items()}
             for n, st in statuses.items():
                 pids.setdefault(n, int(st.get("pid", 0)))
+        except BaseException as exc:  # cut short: keep what was counted (metrics.json)
+            attach_partial(exc, self._partial_record())
+            raise
         finally:
             self.spawner.stop_all()
+            if self.run_secret is not None:
+                self.run_secret.close()
             if self.router is not None:
                 try:
                     self.router.close()
@@ -250,9 +284,39 @@ class Launcher:
             router_locator=router.locator,
             rejected_by_harness=bad,
             untrusted_by_harness=self.guard.untrusted_by_topic(),
+            unauthenticated_by_harness=dict(router.bus.counters.unauthenticated),
             restarts=dict(supervision.supervisor.restarts),
             service_events=list(supervision.supervisor.events),
             retired_statuses=supervision.retired,
+        )
+
+    def _partial_record(self) -> RunRecord:
+        """What a run cut short has counted so far: the services' last status (asked now,
+        while they still run: their refusals and fault counters), the harness's refusals, the
+        restarts and events; no messages (the series of a cut-short run is not written)."""
+        statuses: dict[str, dict[str, Any]] = {}
+        router = self.router
+        if router is not None:
+            try:
+                statuses = collect_status(router.bus.session, self.opts.prefix, self.opts.vehicle)
+            except Exception as exc:  # the counts are a courtesy: never mask the run's error
+                log.warning("could not ask the services' last status: %s", exc)
+        sup = self.supervision
+        return RunRecord(
+            messages={},
+            statuses=statuses,
+            pids={n: p.pid for n, p in self.spawner.procs.items()},
+            wall_s=0.0,
+            sim_s=self.sc.duration_s,
+            ticks=max(self.clock.k_issued + 1, 0),
+            router_locator=router.locator if router is not None else "",
+            untrusted_by_harness=self.guard.untrusted_by_topic(),
+            unauthenticated_by_harness=(
+                dict(router.bus.counters.unauthenticated) if router is not None else {}
+            ),
+            restarts=dict(sup.supervisor.restarts) if sup is not None else {},
+            service_events=list(sup.supervisor.events) if sup is not None else [],
+            retired_statuses=sup.retired if sup is not None else {},
         )
 
 

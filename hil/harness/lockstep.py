@@ -68,6 +68,11 @@ class LockstepClock:
         The last lines of a service's log, for the error of one that died.
     progress : Progress
         The run's progress lines.
+    audit : callable, optional
+        ``audit(pending)``: the false counts the services in ``pending`` wait on (one line
+        each, :func:`hil.trust.guard.count_lies`), asked once a tick has waited
+        :data:`SLOW_REPORT_S`: a stall on messages that were never put ends the run at once,
+        naming the liar, instead of after ``stall_timeout_s``.
     """
 
     def __init__(
@@ -78,8 +83,10 @@ class LockstepClock:
         not_alive: Callable[[Iterable[str]], list[str]],
         log_tail: Callable[[str], str],
         progress: Progress,
+        audit: Callable[[list[str]], list[str]] | None = None,
     ) -> None:
         self.sc = sc
+        self.audit = audit
         self.board = board
         self.guard = guard
         self.not_alive = not_alive
@@ -215,6 +222,12 @@ class LockstepClock:
             )
         if waited_s < next_slow:
             return next_slow
+        lies = self.audit(pending) if self.audit is not None else []
+        if lies:
+            raise RunError(
+                f"lockstep stalled at tick {k} (t = {t_s:.2f} s) on counts that were never "
+                f"put: {'; '.join(lies)}"
+            )
         # The slow ones have every input of tick k; the others wait on them.
         with self.board.lock:
             slow = [

@@ -11,6 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+PARTIAL_ATTR = "hil_partial_record"
+"""The attribute of an exception that cut a run short holding what the run had counted."""
+
 RECORDED = ("ship_truth", "auv_truth", "nav", "fix", "thrust", "link", "telemetry")
 """Topics the harness records for the metrics (truth, navigation, fixes, commands, link)."""
 
@@ -29,8 +32,22 @@ class RunRecord:
     rejected_by_harness: int = 0
     # Implausible messages the harness refused (recorded topics, dones), per topic.
     untrusted_by_harness: dict[str, int] = field(default_factory=dict)
+    # Messages the harness accepted without a MAC from an external device without a key.
+    unauthenticated_by_harness: dict[str, int] = field(default_factory=dict)
     # Service faults (docs/faults.md): restarts per service, kill/death/restart events, and
     # the last status of each incarnation that was killed (its counters are not lost).
     restarts: dict[str, int] = field(default_factory=dict)
     service_events: list[dict[str, Any]] = field(default_factory=list)
     retired_statuses: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+
+def attach_partial(exc: BaseException, rec: RunRecord) -> None:
+    """Keep ``rec``, what a run cut short by ``exc`` had counted, on the exception: the
+    caller that writes metrics.json reads it back with :func:`partial_of`."""
+    setattr(exc, PARTIAL_ATTR, rec)
+
+
+def partial_of(exc: BaseException) -> RunRecord | None:
+    """The :class:`RunRecord` :func:`attach_partial` kept on ``exc``, if any."""
+    rec = getattr(exc, PARTIAL_ATTR, None)
+    return rec if isinstance(rec, RunRecord) else None

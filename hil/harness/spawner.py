@@ -103,6 +103,9 @@ class Spawner:
         self.identity = identity or (lambda bus, _name: bus)
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.locator = ""
+        # The run's keys for every child (hil/trust/run_keys.py), set by the launcher: in the
+        # environment, never in the config files that tools read.
+        self.extra_env: dict[str, str] = {}
 
     # -- configs ------------------------------------------------------------------------------
     def service_bus(self, name: str) -> BusConfig:
@@ -144,7 +147,7 @@ class Spawner:
             stdout=logf,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
-            env=child_env(self.opts.service_env),
+            env=child_env({**self.opts.service_env, **self.extra_env}),
             start_new_session=True,  # Ctrl-C reaches the launcher, which stops them in order
         )
         logf.close()

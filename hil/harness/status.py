@@ -265,6 +265,7 @@ STATUS_FIELDS: dict[str, Check] = {
     "rejected_by_topic": counts,
     "reject_reasons": counts,
     "untrusted_by_topic": counts,
+    "unauthenticated_by_topic": counts,
     "last_reject": text,
     # shared/runtime.py
     "tick": integer,
@@ -272,6 +273,7 @@ STATUS_FIELDS: dict[str, Check] = {
     "cpu_s": amount,
     "epoch_monotonic": optional(number),
     "t_now_s": optional(number),
+    "waiting_for": counts,
     # shared/faults.py: per topic, COUNT_KEYS, pending and last_seq
     "faults": mapping_of(counts),
     "fault_events": list_of(mapping_of(_plain)),

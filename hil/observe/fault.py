@@ -89,6 +89,7 @@ def request(
     req: dict[str, Any],
     timeout_s: float = 2.0,
     security: SecurityConfig | None = None,
+    own: tuple[str, bytes] | None = None,
 ) -> list[dict[str, Any]]:
     """Send ``req`` to every service's fault control endpoint; their JSON answers (a secure
     run: as the identity of ``security``, which must be the harness: only it may query
@@ -96,6 +97,7 @@ def request(
     import zenoh
 
     from shared.bus import BusConfig, query_json, zenoh_config
+    from shared.security import RunAuth
 
     cfg = BusConfig(
         prefix=prefix, vehicle=vehicle, mode="client", connect=(locator,), security=security
@@ -104,13 +106,13 @@ def request(
         session = zenoh.open(zenoh_config(cfg))
     except Exception as exc:  # zenoh raises its own error type when nobody listens
         raise FaultCommandError(f"cannot connect to {locator}: {exc}") from exc
+    key = control_key(prefix, vehicle, "faults")
+    payload = json.dumps(req).encode()
+    # The run's control endpoints answer only its own tools (docs/protocol.md, "Message
+    # authentication"): ``own`` is the tools' key from the run's private folder.
+    att = None if own is None else RunAuth(own=own).sign(own[0], key, payload)
     try:
-        out = query_json(
-            session,
-            control_key(prefix, vehicle, "faults"),
-            timeout_s,
-            payload=json.dumps(req).encode(),
-        )
+        out = query_json(session, key, timeout_s, payload=payload, attachment=att)
     finally:
         session.close()
     return sorted(out, key=lambda r: str(r.get("service", "")))

@@ -168,6 +168,23 @@ def untrusted_metrics(rec: RunRecord, checked: CheckedStatuses | None = None) ->
         "untrusted": dict(sorted(per_topic.items())),
         "untrusted_total": total,
         **refusal_metrics(checked.refusals),
+        **unauthenticated_metrics(rec, checked),
+    }
+
+
+def unauthenticated_metrics(rec: RunRecord, checked: CheckedStatuses) -> dict[str, Any]:
+    """Messages used although they came without a MAC, per topic: those of an external
+    device that was given no key (docs/protocol.md, "Message authentication"), summed over
+    every receiver. Only when there were some (the document of a run without is unchanged)."""
+    per_topic: dict[str, int] = dict(rec.unauthenticated_by_harness)
+    for st in checked.every():
+        for topic, n in (st.get("unauthenticated_by_topic") or {}).items():
+            per_topic[str(topic)] = per_topic.get(str(topic), 0) + int(n)
+    if not per_topic:
+        return {}
+    return {
+        "unauthenticated": dict(sorted(per_topic.items())),
+        "unauthenticated_total": sum(per_topic.values()),
     }
 
 
@@ -182,9 +199,15 @@ def completeness(sc: Scenario, series: Any) -> tuple[bool, str]:
     return True, ""
 
 
-def incomplete_document(sc: Scenario, reason: str) -> dict[str, Any]:
-    """metrics.json of a run cut short before any result could be collected."""
-    return {
+def incomplete_document(
+    sc: Scenario, reason: str, partial: RunRecord | None = None
+) -> dict[str, Any]:
+    """metrics.json of a run cut short before any result could be collected; with
+    ``partial`` (what the launcher had counted when it stopped,
+    :func:`hil.harness.run_record.partial_of`) its counts too: ``untrusted`` (and
+    ``unauthenticated``), each service's published/received/rejected and reject reasons, the
+    fault counters, restarts and service events."""
+    doc: dict[str, Any] = {
         "complete": False,
         "reason": reason,
         "scenario": sc.name,
@@ -193,6 +216,30 @@ def incomplete_document(sc: Scenario, reason: str) -> dict[str, Any]:
         "seed": sc.seed,
         "sim_s": sc.duration_s,
     }
+    if partial is None:
+        return doc
+    checked = check_statuses(partial.statuses, partial.retired_statuses)
+    services = []
+    for name in SERVICES:
+        st = checked.final.get(name, {})
+        services.append(
+            {
+                "name": name,
+                "pid": partial.pids.get(name, st.get("pid")),
+                "published": int(st.get("published", 0)),
+                "received": int(st.get("received", 0)),
+                "rejected": int(st.get("rejected", 0)),
+                "reject_reasons": dict(st.get("reject_reasons") or {}),
+            }
+        )
+    doc["ticks"] = partial.ticks
+    doc["services"] = services
+    doc["faults"] = aggregate_fault_counts(checked.every())
+    doc["restarts"] = sum(partial.restarts.values())
+    doc["restarts_by_service"] = dict(partial.restarts)
+    doc["service_events"] = list(partial.service_events)
+    doc.update(untrusted_metrics(partial, checked))
+    return doc
 
 
 def fault_metrics(rec: RunRecord, series: Any, checked: CheckedStatuses) -> dict[str, Any]:

@@ -45,6 +45,15 @@ def summary_table(doc: dict[str, Any]) -> str:
             f"(x{doc['sim_s'] / max(doc['wall_s'], 1e-9):.1f})",
         ),
     ]
+    unauth = doc.get("unauthenticated") or {}
+    if unauth:  # an --external device without the run's key: taken, judged by plausibility
+        rows.append(
+            (
+                "without a MAC (taken)",
+                f"{doc.get('unauthenticated_total', 0)}"
+                + "".join(f", {k} {v}" for k, v in sorted(unauth.items())),
+            )
+        )
     refused = doc.get("status_fields_refused") or []
     if refused:
         rows.append(("status fields refused", _refusals_line(refused, doc.get("untrusted", {}))))

@@ -18,6 +18,7 @@ from typing import Any
 from hil.harness.launcher import run_scenario
 from hil.harness.options import RunOptions
 from hil.harness.run_dir import dump_json, mark_run_json, resume_offload
+from hil.harness.run_record import partial_of
 from hil.harness.scenario import Scenario
 from hil.observe.foxglove.convert import ViewBuilder
 from hil.observe.foxglove.events import planned_events
@@ -93,7 +94,7 @@ def execute(
         doc = write_results(sc, rec, out_dir, external, extra={"secure": secure})
     except BaseException as exc:  # cut short (signal, stall, crash): say so, then go on failing
         reason = cut_short_reason(exc)
-        dump_json(out_dir / "metrics.json", incomplete_document(sc, reason))
+        dump_json(out_dir / "metrics.json", incomplete_document(sc, reason, partial_of(exc)))
         mark_run_json(out_dir, False, reason)
         raise
     mark_run_json(out_dir, doc["complete"], doc["reason"])

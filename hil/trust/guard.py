@@ -14,6 +14,8 @@ from __future__ import annotations
 import logging
 import threading
 from collections import Counter
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 from shared.plausibility import (
     SeqWindow,
@@ -75,3 +77,35 @@ class HarnessGuard:
     def untrusted_by_topic(self) -> dict[str, int]:
         with self._lock:
             return dict(self._untrusted)
+
+
+def count_lies(
+    pending: Iterable[str],
+    statuses: Mapping[str, Mapping[str, Any]],
+    arrived_at_harness: Mapping[str, int],
+) -> list[str]:
+    """The false counts a lockstep stall waits on: for each service in ``pending`` whose
+    status says it waits for messages an upstream's done claims (``waiting_for``, topic ->
+    claimed count), the claims that no receiver has seen that many messages of, neither the
+    waiting service, nor any other service (``received_by_topic`` + ``rejected_by_topic``:
+    every message that arrived, refused or not), nor the harness (``arrived_at_harness``, for
+    the topics it records). Data is put before the done that counts it, on the same links, so
+    a claim that nobody has seen fulfilled seconds later was never put: the publisher lied
+    about its counts (a certified service can; docs/security.md). One line per lie."""
+    lies = []
+    for name in pending:
+        waiting = statuses.get(name, {}).get("waiting_for") or {}
+        for topic, claimed in sorted(waiting.items()):
+            seen = [int(arrived_at_harness.get(topic, 0))]
+            for st in statuses.values():
+                got = (st.get("received_by_topic") or {}).get(topic, 0)
+                refused = (st.get("rejected_by_topic") or {}).get(topic, 0)
+                seen.append(int(got) + int(refused))
+            if int(claimed) > max(seen):
+                who = TOPICS[topic].publisher if topic in TOPICS else "?"
+                lies.append(
+                    f"{who}'s done claims {int(claimed)} {topic} messages, but no receiver "
+                    f"has seen more than {max(seen)} ({name} waits for them): its counts "
+                    "are false"
+                )
+    return lies
