@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -87,3 +88,71 @@ def test_option_types_of_the_verbs_import_nothing_heavy() -> None:
         "['run', 'nominal', '--view', '0', '--seed', '7', '--out', 'x', '--group', 'all'])"
     )
     assert not loaded & set(HEAVY), loaded & set(HEAVY)
+
+
+NUMERICS = ("scipy", "osqp", "filterpy", "matplotlib")
+"""The numerics stack: no verb that only moves or shows messages may load it."""
+
+DECODES_ARRAYS = {"echo", "pub", "monitor"}
+"""Verbs that decode messages with array fields (AcqBuffer samples, tracks): numpy is theirs."""
+
+ZENOH_VIA_BUS = {"router"}
+"""Verbs whose numpy comes only with Zenoh's session code: shared.bus imports shared.protocol,
+whose message classes are numpy arrays (nothing of it is decoded by the verb)."""
+
+
+def _modules_of_call(argv: list[str], tmp: str) -> tuple[set[str], str]:
+    """Top-level modules loaded by `hil ARGV` run to its end (output discarded), and its
+    ``-X importtime`` report (what a user would run to see the same)."""
+    code = (
+        "import contextlib, io, sys\n"
+        "from hil.cli import main\n"
+        "out, err = io.StringIO(), io.StringIO()\n"
+        "with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):\n"
+        "    try:\n"
+        f"        main({argv!r})\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print(' '.join(sys.modules))\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", code],
+        capture_output=True, text=True, check=True, cwd=tmp,
+    )  # fmt: skip
+    return {m.split(".")[0] for m in res.stdout.split()}, res.stderr
+
+
+@pytest.mark.parametrize(
+    ("verb", "argv"),
+    [
+        ("echo", ["echo", "fix", "--recording", "{tmp}/r.mcap"]),
+        ("pub", ["pub", "thrust", "--connect", "tcp/127.0.0.1:9"]),
+        ("monitor", ["monitor", "--connect", "tcp/127.0.0.1:9", "--once", "0.1"]),
+        ("router", ["router", "--listen", "tcp/0.0.0.0:0"]),
+        ("scenarios", ["scenarios"]),
+        pytest.param("keys", ["keys", "policy"], marks=pytest.mark.xfail(
+            strict=True, reason="hil.trust.secure.policy_for takes the topic table from the "
+            "services' classes (services/registry), which import their cores")),
+        pytest.param("fault", ["fault", "--connect", "tcp/127.0.0.1:9", "list"],
+                     marks=pytest.mark.xfail(strict=True, reason="hil/commands/fault.py "
+                     "imports the scenario machinery (hil.harness.scenario: every service)")),
+    ],
+)  # fmt: skip
+def test_verbs_that_do_not_compute_load_no_numerics(
+    verb: str, argv: list[str], tmp_path: Path
+) -> None:
+    if verb == "echo":
+        from hil.observe.mcap import write_messages
+        from shared.protocol import TOPICS, Fix
+
+        key = TOPICS["fix"].key("hil", "auv1")
+        write_messages(tmp_path / "r.mcap", [(key, Fix(seq=1, t_s=0.05).encode(), 9)], {})
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    loaded, importtime = _modules_of_call(argv, str(tmp_path))
+    assert "import time:" in importtime
+    assert not loaded & set(NUMERICS), f"hil {verb}: {sorted(loaded & set(NUMERICS))}"
+    if verb not in DECODES_ARRAYS | ZENOH_VIA_BUS:
+        assert "numpy" not in loaded, f"hil {verb} loads numpy"
+    # --help of the same verbs, under -X importtime as the issue asks: nothing heavy at all
+    loaded_help, _ = _modules_of_call([verb, "--help"], str(tmp_path))
+    assert not loaded_help & set(HEAVY), f"hil {verb} --help: {loaded_help & set(HEAVY)}"

@@ -101,7 +101,8 @@ def test_pub_then_echo_live(router: tuple[zenoh.Session, str], tmp_path: Path) -
                       "--rate", "50")  # fmt: skip
         assert res.returncode == 0, res.stderr
         msgs = [decode(got.get(timeout=10.0), ThrustCommand) for _ in range(3)]
-        assert [m.seq for m in msgs] == [0, 1, 2] and all(m.tau_yaw_nm == 1.5 for m in msgs)
+        # Nothing else on the key: numbered from 1, as a service numbers a topic.
+        assert [m.seq for m in msgs] == [1, 2, 3] and all(m.tau_yaw_nm == 1.5 for m in msgs)
     finally:
         sub.undeclare()
     # echo: started first, then fed by the test until it has printed --count messages

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from hil.harness.scenario import load_scenario
-from hil.observe.foxglove.channels import CH_EVENTS, CH_SCENE, CHANNELS, ViewMessage
+from hil.observe.foxglove.channels import CH_EVENTS, CH_SCENE, CHANNELS, ChannelClock, ViewMessage
 from hil.observe.foxglove.convert import ViewBuilder, view_of
 from hil.observe.foxglove.decode import ViewDecodeError, decode_view
 from hil.observe.foxglove.events import planned_events
@@ -216,8 +216,17 @@ def _check_recording_view(path: Path) -> Counter[str]:
             assert schema is not None
             doc = decode_view(schema.name, schema.encoding, schema.data, "json", m.data)
             assert isinstance(doc["t_s"], float)
-            assert m.publish_time == m.log_time  # both: epoch + the message's simulated time
+            # publish time: epoch + the message's simulated time; log time the same, or its
+            # channel's latest when the message arrived after a later one (ChannelClock)
+            assert m.log_time >= m.publish_time
             n[ch.topic] += 1
+        f.seek(0)
+        last: dict[str, int] = {}
+        for _schema, ch, m in make_reader(f).iter_messages(
+            topics=[c.topic for c in view], log_time_order=False
+        ):  # in the order written: each decoded channel's log time never goes back
+            assert m.log_time >= last.get(ch.topic, 0), (ch.topic, m.log_time, last[ch.topic])
+            last[ch.topic] = m.log_time
     # The scene holds the ship, the AUV and the cone (the very first one may precede the
     # first ship state: the AUV's and the ship's states of a tick arrive in either order).
     assert scenes and all({"ship", "auv", "cone", "optical_line"} <= ids for ids in scenes[1:])
@@ -245,6 +254,32 @@ def test_recording_has_decodable_view_channels(tmp_path: Path, no_orphans: None)
         ]
     assert times[-1] == pytest.approx(2.0)  # log time = epoch + simulated time
     assert json.loads(meta["run"]["scenario"])["duration_s"] == 2.0
+
+
+@pytest.mark.multiproc
+def test_realtime_recording_view_channels_are_monotonic(tmp_path: Path, no_orphans: None) -> None:
+    """In realtime the sources arrive in any order across keys (the ship's state of t_k+1
+    before the AUV's of t_k): each decoded channel still goes forward in log time."""
+    rec_file = tmp_path / "rt.mcap"
+    res = run_hil(
+        "run", "nominal", "--clock", "realtime", "--duration", "3", "--out", str(tmp_path / "a"),
+        "--quiet", "--record", str(rec_file),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    n = _check_recording_view(rec_file)
+    assert n["/scene"] > 0 and n["/acoustic/buffer"] > 0
+
+
+def test_channel_clock_holds_a_late_message_at_its_channels_latest_time() -> None:
+    clock = ChannelClock(epoch_ns=1_000)
+    a, b = CHANNELS[0], CHANNELS[1]
+    assert clock.log_ns(ViewMessage(a, 2.0, b"")) == 1_000 + 2_000_000_000
+    late = ViewMessage(a, 1.5, b"")
+    assert clock.log_ns(late) == 1_000 + 2_000_000_000  # held at the channel's latest
+    assert clock.own_ns(late) == 1_000 + 1_500_000_000  # its own time is kept apart
+    assert clock.log_ns(ViewMessage(b, 1.0, b"")) == 1_000 + 1_000_000_000  # per channel
+    assert clock.log_ns(ViewMessage(a, 2.5, b"")) == 1_000 + 2_500_000_000
+    assert clock.held == 1
 
 
 def _fields_of(ch: Any) -> set[str]:

@@ -48,6 +48,27 @@ def test_report_of_a_runs_recording_reproduces_its_metrics(
     pub = {s["name"]: s["published"] for s in got["services"]}
     for s in doc["services"]:
         assert pub[s["name"]] == s["published"], s
+    assert "late_start_notes" not in got  # the run's own recording starts with the run
+
+    # The same recording joined 3 s late (as `hil record` joining a running run): the report
+    # says so, and what that does to each metric.
+    from hil.observe.mcap import read_mcap
+    from hil.observe.wire import header_time_s
+
+    full = read_mcap(rec)
+    late = tmp_path / "late.mcap"
+    items = [(m.key, m.data, m.log_time_ns) for m in full.messages
+             if (header_time_s(m.data) or 0.0) >= 3.0]  # fmt: skip
+    write_messages(late, items, dict(full.run))
+    res = run_hil("report", str(late), "--out", str(tmp_path / "late"))
+    assert res.returncode == 0, res.stderr
+    assert "NOTE: the recording starts at t = 3.00 s, not t = 0" in res.stdout, res.stdout
+    late_doc = json.loads((tmp_path / "late" / "metrics.json").read_text())
+    assert late_doc["recording_starts_s"] == 3.0
+    notes = " | ".join(late_doc["late_start_notes"])
+    assert "t_a is the first time inside the cone after t = 3.00 s" in notes
+    assert "RMSE (and the localisation RMSE) over [3.00 s, the end] instead of [0 s" in notes
+    assert "bits are counted from t = 3.00 s" in notes
 
 
 def test_report_names_what_is_missing(tmp_path: Path) -> None:
@@ -77,3 +98,17 @@ def test_clock_of_a_recording_without_metadata_is_inferred(tmp_path: Path) -> No
     done = Done(seq=1, t_s=0.0, tick=0).encode()
     write_messages(path, [("hil/auv1/clock/done/ship", done, 1)], {"prefix": "hil"})
     assert recorded_clock(read_mcap(path)) == "lockstep"
+
+
+def test_late_start_notes_name_each_metric() -> None:
+    from hil.results.report import late_start_notes
+
+    sc = scenario("disturbance")
+    assert late_start_notes(sc, 0.05) == []
+    dist = sc.disturbance_t_s
+    assert dist is not None
+    before = " | ".join(late_start_notes(sc, dist + 5.0))
+    assert "came before the recording: the restore time" in before and "is unknown" in before
+    after = " | ".join(late_start_notes(sc, dist - 5.0))
+    assert "restore time is unaffected" in after
+    assert "t_b (inside to the end)" in after and "bits are counted from" in after

@@ -26,5 +26,6 @@ COMMANDS: dict[str, str] = {
     "view": "serve a running emulation live to Foxglove (WebSocket)",
     "echo": "print the decoded messages of one key, live or from a recording",
     "pub": "publish hand-made messages of one topic into a run (bench tests of a device)",
+    "router": "start a run's Zenoh router without Docker, configured as compose.yaml's",
 }
 """Verb -> one-line help, in the order ``hil --help`` lists them."""

@@ -23,7 +23,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "each with --json. KEY is a topic name (fix), a key suffix (loc/fix), a full key "
             "(hil/auv1/loc/fix) or an expression with * (clock/done/*). Live from a run "
             "(--run OUT or --connect LOCATOR) until Ctrl-C or --count, or from a recording "
-            "(--recording FILE.mcap). A payload that does not decode is shown with the reason."
+            "(--recording FILE.mcap). A payload that does not decode is shown with the reason. "
+            "A KEY that names no topic (nor a done, status, alive or control key) is refused with "
+            "the nearest topic's name (exit status 2)."
         ),
     )
     p.add_argument("key", help="topic name, key suffix, full key, or key expression")
@@ -49,10 +51,11 @@ def run(args: argparse.Namespace) -> int:
         from hil.observe.mcap import read_mcap
 
         rec = read_mcap(args.recording)  # its run metadata names the prefix and vehicle
-        expr = resolve_key(
-            args.key, args.prefix or rec.run.get("prefix", "hil"),
-            args.vehicle or rec.run.get("vehicle", "auv1"),
-        )  # fmt: skip
+        prefix = args.prefix or rec.run.get("prefix", "hil")
+        vehicle = args.vehicle or rec.run.get("vehicle", "auv1")
+        if not _known(args.key, prefix, vehicle):
+            return 2
+        expr = resolve_key(args.key, prefix, vehicle)
         n = 0
         for key, payload in recorded(args.recording, expr):
             print(fmt(key, payload), flush=True)
@@ -72,6 +75,8 @@ def _live(args: argparse.Namespace, fmt: object) -> int:
 
     try:
         target = resolve_target(args, "echo")
+        if not _known(args.key, target.prefix, target.vehicle):
+            return 2
         say_identity("echo", target.security, args.identity, "echo")
         session = open_session(target)
     except JoinError as exc:
@@ -102,3 +107,18 @@ def _live(args: argparse.Namespace, fmt: object) -> int:
         sub.undeclare()
         session.close()
     return 0
+
+
+def _known(ref: str, prefix: str, vehicle: str) -> bool:
+    """Whether ``ref`` names something of the run; if not, say so with the nearest topic (an
+    unknown key would otherwise be listened to in silence until Ctrl-C)."""
+    from hil.observe.echo import suggest_topic, unknown_ref
+    from shared.protocol import TOPICS
+
+    if not unknown_ref(ref, prefix, vehicle):
+        return True
+    near = suggest_topic(ref)
+    hint = f" (did you mean {near!r}?)" if near else ""
+    names = ", ".join(TOPICS)
+    print(f"hil echo: {ref!r} is not a topic{hint}; topics: {names}", file=sys.stderr)
+    return False

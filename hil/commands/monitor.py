@@ -21,7 +21,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "Listen to a running emulation (or a device) and show, per key, the message rate "
             "and jitter, payload size, sequence gaps, decode errors with the last reason, and "
             "which services are alive; in realtime, warnings when services disagree on the run's "
-            "epoch or a key's data is stale or silent. Refreshes every second until Ctrl-C."
+            "epoch or a key's data is stale or silent; from the services' status counters, in "
+            "either clock, acquisition buffers extrapolated past the truth they were made from "
+            "and realtime deadline misses (with how many came while it watched). Refreshes "
+            "every second until Ctrl-C."
         ),
     )
     p.add_argument("keyexpr", nargs="?", help="what to watch (default: PREFIX/VEHICLE/**)")

@@ -19,7 +19,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "RMSEs, time in cone, bits; series.csv; figure.png) from a recording: a "
             "`hil run --record` file, or a deployment recorded with "
             "`hil record --connect LOCATOR --for S FILE.mcap`. The metrics are computed by the "
-            "same function as `hil run`'s, so a run's own recording reproduces its metrics.json."
+            "same function as `hil run`'s, so a run's own recording reproduces its metrics.json. "
+            "A recording that starts after t = 0 (hil record joined late) is said to, with "
+            "what that does to each metric (t_a, t_b, restore time, RMSE window, bits)."
         ),
     )
     p.add_argument("file", type=Path, help="the .mcap recording")
@@ -43,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil report: {exc}", file=sys.stderr)
         return 1
     print(f"hil report: {args.file} evaluated with {where}")
+    for note in doc.get("late_start_notes", []):
+        print(f"  NOTE: {note}")
     print(summary_table(doc))
     print(f"  results in {args.out}/ (metrics.json, series.csv, figure.png)")
     return 0

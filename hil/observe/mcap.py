@@ -41,7 +41,7 @@ from typing import IO, Any
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from hil.observe.foxglove.channels import ViewMessage
+from hil.observe.foxglove.channels import ChannelClock, ViewMessage
 from hil.observe.wire import header_seq, header_time_s, message_class_for, split_key
 from shared.protocol import HEADER_SIZE, MAGIC, MESSAGE_TYPES, TOPICS, Message
 from shared.protocol_doc import message_table
@@ -87,6 +87,7 @@ class McapLog:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._view_channels: dict[str, int] = {}
+        self._view_clock: ChannelClock | None = None
         self.counts: Counter[str] = Counter()
         self.closed = False
 
@@ -135,7 +136,13 @@ class McapLog:
         self.counts[key] += 1
 
     def write_view(self, items: Iterable[ViewMessage], epoch_ns: int) -> None:
-        """Append decoded view messages (log time ``epoch_ns`` + their simulated time)."""
+        """Append decoded view messages: publish time ``epoch_ns`` + their simulated time, and
+        log time the same unless that is earlier than their channel's latest, which they are
+        then logged at (:class:`~hil.observe.foxglove.channels.ChannelClock`: each decoded
+        channel's log time never goes back, whatever order the sources arrived in)."""
+        if self._view_clock is None or self._view_clock.epoch_ns != epoch_ns:
+            self._view_clock = ChannelClock(epoch_ns)
+        clock = self._view_clock
         for vm in items:
             ch = vm.channel
             cid = self._view_channels.get(ch.topic)
@@ -151,8 +158,12 @@ class McapLog:
                     schema_id=sid,
                     metadata={"view": "decoded"},
                 )
-            t_ns = epoch_ns + max(round(vm.t_s * 1e9), 0)
-            self._writer.add_message(channel_id=cid, log_time=t_ns, data=vm.data, publish_time=t_ns)
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=clock.log_ns(vm),
+                data=vm.data,
+                publish_time=clock.own_ns(vm),
+            )
             self.counts[ch.topic] += 1
 
     def metadata(self, name: str, data: dict[str, str]) -> None:

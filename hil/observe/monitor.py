@@ -7,7 +7,11 @@ reason; plus which services hold a liveliness token. Refreshes every second unti
 
 Warnings (realtime, :func:`health_warnings`): services that disagree on the run's epoch (each
 one's status ``t_now_s`` against this process's clock), and keys whose data is stale (its
-header time lags the run's clock when it arrives) or that went silent.
+header time lags the run's clock when it arrives) or that went silent. From the status
+counters (:func:`counter_warnings`, either clock): acquisition buffers made past the end of the
+truth they came from (``extrapolated``: the states of the window's end had not arrived) and
+realtime timer steps that fell behind (``deadline_misses``), each with how many came while
+this monitor watched.
 """
 
 from __future__ import annotations
@@ -105,6 +109,9 @@ class Monitor:
         self.epochs: dict[str, float] = {}  # service -> its t = 0 on this process's clock
         self.clocks: dict[str, str] = {}
         self.beacon_epoch: float | None = None  # from the clock master's beacons
+        # Each service's status counters (counter_warnings): the first answer and the last.
+        self.first_counters: dict[str, dict[str, float]] = {}
+        self.counters: dict[str, dict[str, float]] = {}
         self._sub = session.declare_subscriber(key_expr, on_sample)
         self._alive_sub = session.liveliness().declare_subscriber(
             f"{target.base}/alive/*", self._on_alive, history=True
@@ -149,6 +156,8 @@ class Monitor:
             name = who if isinstance(who, str) and len(who) <= MAX_TEXT else "?"
             st, _refused = check_status(name, reply)
             self.clocks[name] = str(st.get("clock", ""))
+            self.counters[name] = status_counters(st)
+            self.first_counters.setdefault(name, self.counters[name])
             t_now = st.get("t_now_s")
             if t_now is not None:
                 # The answer left the service between t_sent and now: take the middle.
@@ -184,14 +193,19 @@ class Monitor:
         run_epoch = self.beacon_epoch
         if run_epoch is None and self.epochs:
             run_epoch = float(np.median(list(self.epochs.values())))
-        warnings = health_warnings(
-            self.epochs, list(self.stats.values()), run_epoch, now, realtime
-        ) if realtime else []
+        warnings = (
+            health_warnings(self.epochs, list(self.stats.values()), run_epoch, now, realtime)
+            if realtime
+            else []
+        )
+        warnings += counter_warnings(self.first_counters, self.counters)
         return {
             "warnings": warnings,
             "epoch_offsets_ms": {
                 n: round(1e3 * (e - run_epoch), 1) for n, e in sorted(self.epochs.items())
-            } if run_epoch is not None else {},
+            }
+            if run_epoch is not None
+            else {},
             "connect": list(self.target.connect),
             "prefix": self.target.prefix,
             "vehicle": self.target.vehicle,
@@ -256,6 +270,62 @@ def health_warnings(
     return out
 
 
+def status_counters(status: dict[str, Any]) -> dict[str, float]:
+    """The counters of a (checked) status answer that :func:`counter_warnings` reads:
+    ``deadline_misses`` (every service) and the acquisition's ``extrapolated`` buffers and
+    their largest lead over the truth (ms); absent ones are left out."""
+    out: dict[str, float] = {}
+    misses = status.get("deadline_misses")
+    if isinstance(misses, int):
+        out["deadline_misses"] = float(misses)
+    extra = status.get("extrapolated")
+    if isinstance(extra, dict):
+        for field_name in ("buffers", "max_ms"):
+            v = extra.get(field_name)
+            if isinstance(v, int | float) and math.isfinite(v):
+                out[f"extrapolated_{field_name}"] = float(v)
+    return out
+
+
+def counter_warnings(
+    first: dict[str, dict[str, float]], last: dict[str, dict[str, float]]
+) -> list[str]:
+    """What the services' status counters say went wrong (``last``: each one's newest
+    :func:`status_counters`; ``first``: its first answer to this monitor, so the warning says
+    how many came while it watched).
+
+    Parameters
+    ----------
+    first, last : dict
+        Service name -> counters, as :func:`status_counters` returns them.
+    """
+    out: list[str] = []
+    for name in sorted(last):
+        now, then = last[name], first.get(name, {})
+        grew = {k: v - then.get(k, 0.0) for k, v in now.items() if v > then.get(k, 0.0)}
+        n = now.get("extrapolated_buffers", 0.0)
+        if n > 0:
+            lead = now.get("extrapolated_max_ms", 0.0)
+            seen = _while_watched(grew, "extrapolated_buffers")
+            out.append(
+                f"{name}: {n:.0f} buffer(s) extrapolated past the truth they are made from "
+                f"(by up to {lead:.1f} ms{seen}): the states of the window's end arrived "
+                "after the window was made"
+            )
+        misses = now.get("deadline_misses", 0.0)
+        if misses > 0:
+            out.append(
+                f"{name}: {misses:.0f} deadline miss(es){_while_watched(grew, 'deadline_misses')}: "
+                "its realtime timer fell behind (an overloaded CPU, or a step slower than its "
+                "period)"
+            )
+    return out
+
+
+def _while_watched(grew: dict[str, float], key: str) -> str:
+    return f", {grew[key]:.0f} while watched" if key in grew else ""
+
+
 def _num(v: float | None, fmt: str) -> str:
     return "-" if v is None or not math.isfinite(v) else format(v, fmt)
 
@@ -286,7 +356,3 @@ def render(snap: dict[str, Any]) -> str:
     for w in snap.get("warnings", []):
         lines.append(f"WARNING: {w}")
     return "\n".join(lines)
-
-
-
-

@@ -291,10 +291,14 @@ def panel_data(a: Any, ds: Mapping[str, Any], data: Mapping[str, Any]) -> None:
     )
     gp, cap = data.get("goodput_bps"), data.get("capacity_bps")
     if gp is not None and cap is not None:
+        text = f"goodput {gp / 1e6:.1f} Mbit/s, capacity {cap / 1e6:.1f} Mbit/s"
+        up, bound = data.get("goodput_link_up_bps"), data.get("goodput_bound_bps")
+        if up is not None and bound:
+            text += f"\nwhile the link was up {up / 1e6:.1f} of a bound {bound / 1e6:.1f} Mbit/s"
         a.text(
             0.02,
             0.95,
-            f"goodput {gp / 1e6:.1f} Mbit/s, capacity {cap / 1e6:.1f} Mbit/s",
+            text,
             transform=a.transAxes,
             va="top",
             fontsize=8,

@@ -10,6 +10,10 @@ metrics.json, series.csv and figure.png, so a run's own recording gives that run
 The scenario (metric windows, disturbance time, optical parameters) is the one the recording
 carries (``hil run --record`` stores it in the ``run`` metadata); otherwise the one given, or
 the built-in ``nominal`` one with the recording's clock.
+
+A recording that starts after t = 0 (``hil record`` joined a run already going) holds only
+part of the run, and the metrics are those of that part: :func:`late_start_notes` says, per
+metric, what that does (metrics.json ``recording_starts_s`` and ``late_start_notes``).
 """
 
 from __future__ import annotations
@@ -133,5 +137,61 @@ def report(path: Path, out_dir: Path, scenario: str | None = None) -> tuple[dict
             f"{path}: no {TOPICS['auv_truth'].suffix} message was recorded "
             f"(the recording holds {present}); nothing to evaluate"
         )
-    extra = {"report_of": str(path), "scenario_from": where, "undecodable": _bad}
+    extra: dict[str, Any] = {"report_of": str(path), "scenario_from": where, "undecodable": _bad}
+    start_s = min(m.t_s for m in run_rec.messages["auv_truth"])  # realtime: arrival order
+    notes = late_start_notes(sc, start_s)
+    if notes:
+        extra.update(recording_starts_s=start_s, late_start_notes=notes)
     return write_results(sc, run_rec, out_dir, extra=extra), where
+
+
+LATE_START_S = 0.1
+"""A recording whose first AUV state is later than this (two control periods) did not see
+the run's start: a run's own recording starts at t = 0 or t = T_c."""
+
+
+def late_start_notes(sc: Scenario, start_s: float) -> list[str]:
+    """What a recording that starts at ``start_s`` (its first AUV state's time) does to each
+    metric of Section IV (docs/results.md), in the words the report prints; empty when it
+    starts with the run.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario evaluated with (RMSE window, disturbance time).
+    start_s : float
+        Header time of the first recorded AUV state (s).
+    """
+    if start_s <= LATE_START_S:
+        return []
+    t0 = f"t = {start_s:.2f} s"
+    notes = [
+        f"the recording starts at {t0}, not t = 0: every metric is of the recorded part",
+        f"t_a is the first time inside the cone after {t0}: if the AUV had entered before, "
+        "the true t_a is earlier and unknown here",
+        f"t_b (inside to the end) is {t0} or later; if the AUV was inside from the start of the "
+        "recording it reads as the start, and the true t_b is unknown",
+    ]
+    dist = sc.disturbance_t_s
+    if dist is not None:
+        if dist < start_s:
+            notes.append(
+                f"the disturbance at t = {dist:.2f} s came before the recording: the restore "
+                "time (from leaving the cone after it to re-entering for good) is unknown, "
+                "and any value shown is measured from the recording's first exit instead"
+            )
+        else:
+            notes.append(f"restore time is unaffected (the disturbance is at t = {dist:.2f} s)")
+    lo = sc.metrics.rmse_from_s
+    if lo < start_s:
+        hi = sc.metrics.rmse_to_s
+        end = "the end" if hi is None else f"{hi:g} s"
+        notes.append(
+            f"RMSE (and the localisation RMSE) over [{start_s:.2f} s, {end}] instead of "
+            f"[{lo:g} s, {end}]: a shorter window that leaves out the approach"
+        )
+    notes.append(
+        f"bits are counted from {t0}: those delivered before are missing from bits_delivered, "
+        "and the mean bit rate and time in cone are over the recorded time only"
+    )
+    return notes

@@ -48,6 +48,40 @@ class ViewMessage:
     data: bytes
 
 
+class ChannelClock:
+    """Log times of the decoded channels, each channel's never going back.
+
+    A view message is logged at the run's epoch plus its simulated time, but view messages
+    are made in the order their sources arrive, and that is not time order across keys: in
+    realtime a ship state of t_k+1 may arrive before the AUV state of t_k, and both feed
+    ``/scene``; an event is dated by what caused it. A player reads each channel by log time
+    and an MCAP reader merges by it, so a time that went back would be shown out of place
+    (or, in Foxglove, as a jump back). Such a message is logged at its channel's latest log
+    time instead: at most the lateness of its arrival, and its own time stays in its data
+    (and in the MCAP ``publish_time``).
+    """
+
+    def __init__(self, epoch_ns: int) -> None:
+        self.epoch_ns = epoch_ns
+        self._last: dict[str, int] = {}
+        self.held = 0
+        """How many messages were logged later than their own time (for tests, diagnostics)."""
+
+    def own_ns(self, vm: ViewMessage) -> int:
+        """The message's own time as a log time: the epoch plus its simulated time."""
+        return self.epoch_ns + max(round(vm.t_s * 1e9), 0)
+
+    def log_ns(self, vm: ViewMessage) -> int:
+        """The log time of ``vm``: its own, or its channel's latest when that is later."""
+        t_ns = self.own_ns(vm)
+        last = self._last.get(vm.channel.topic)
+        if last is not None and t_ns < last:
+            self.held += 1
+            return last
+        self._last[vm.channel.topic] = t_ns
+        return t_ns
+
+
 def _proto_channel(topic: str, cls: Any) -> ViewChannel:
     s = cls.get_schema()
     return ViewChannel(topic, s.name, s.encoding, bytes(s.data), "protobuf")

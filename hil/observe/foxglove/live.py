@@ -27,7 +27,7 @@ import foxglove
 import zenoh
 
 from hil.harness.options import RunError, RunOptions
-from hil.observe.foxglove.channels import CHANNELS, ViewChannel, ViewMessage
+from hil.observe.foxglove.channels import CHANNELS, ChannelClock, ViewChannel, ViewMessage
 from hil.observe.foxglove.convert import ViewBuilder, view_of
 from hil.observe.foxglove.events import planned_events
 from hil.observe.foxglove.scene import geometry_from_scenario
@@ -71,6 +71,7 @@ class LiveView:
         self.server: Any = None
         self.channels: dict[str, Any] = {}
         self.epoch_ns = time.time_ns()
+        self._clock: ChannelClock | None = None
         self.logged = 0
         self.error: BaseException | None = None
         self._q: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
@@ -141,9 +142,10 @@ class LiveView:
 
     def publish(self, msgs: Sequence[ViewMessage]) -> None:
         """Log view messages to the server's channels."""
+        if self._clock is None or self._clock.epoch_ns != self.epoch_ns:
+            self._clock = ChannelClock(self.epoch_ns)  # each channel's log time never goes back
         for vm in msgs:
-            t_ns = self.epoch_ns + max(round(vm.t_s * 1e9), 0)
-            self.channels[vm.channel.topic].log(vm.data, log_time=t_ns)
+            self.channels[vm.channel.topic].log(vm.data, log_time=self._clock.log_ns(vm))
             self.logged += 1
 
     def close(self) -> None:
