@@ -183,6 +183,7 @@ _Static_assert(sizeof(float) == 4, "the wire carries 4-byte IEEE-754 floats");
 /* Keys outside the topic table: printf formats of PREFIX, VEHICLE, NAME. */
 #define HIL_DONE_KEY_FMT "%s/%s/clock/done/%s"           /* Done of service NAME */
 #define HIL_ALIVE_KEY_FMT "%s/%s/alive/%s"               /* liveliness token */
+#define HIL_RUN_KEY_FMT "%s/%s/run"                      /* the harness's run token */
 #define HIL_STATUS_KEY_FMT "%s/%s/status/%s"             /* JSON status query */
 #define HIL_CONTROL_KEY_FMT "%s/%s/control/%s"           /* run control */
 

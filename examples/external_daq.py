@@ -376,6 +376,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lockstep", action="store_true", help="answer lockstep clock ticks")
     p.add_argument("--free-run", action="store_true", help="realtime: start at once")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: never)")
+    p.add_argument(
+        "--keep-running",
+        action="store_true",
+        help="do not stop when the harness announces the end of the run (its run token "
+        "PREFIX/VEHICLE/run goes away): serve run after run",
+    )
     p.add_argument("--rate", type=float, default=20.0, help="FAULT: buffers per second")
     p.add_argument("--bad-shape", action="store_true", help="FAULT: 4 x 400 buffers")
     p.add_argument("--skip-seq", type=int, default=0, help="FAULT: lose one buffer after every N")
@@ -454,6 +460,20 @@ def main(argv: list[str] | None = None) -> int:
         dev.stop.set()
 
     threading.Thread(target=wait_signal, daemon=True).start()
+    seen, ended = threading.Event(), threading.Event()
+
+    def on_run_token(sample: zenoh.Sample) -> None:
+        # The harness holds PREFIX/VEHICLE/run while the run is on (docs/protocol.md, "End of
+        # the run"): its DELETE, after a PUT, is the end. A token never seen ends nothing.
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+        elif seen.is_set() and not args.keep_running:
+            ended.set()
+            dev.stop.set()
+
+    run_sub = session.liveliness().declare_subscriber(
+        f"{args.prefix}/{args.vehicle}/run", on_run_token, history=True
+    )
     mode = "lockstep" if args.lockstep else ("free-running" if args.free_run else "realtime")
     print(
         f"external_daq: acquisition on {args.prefix}/{args.vehicle}/acq/buffer "
@@ -467,9 +487,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             dev.run_realtime()
     finally:
+        run_sub.undeclare()
         dev.close()
         session.close()
-    print(f"external_daq: stopped after {dev.counts['published']} buffers", file=sys.stderr)
+    why = " (the run is over)" if ended.is_set() else ""
+    print(
+        f"external_daq: stopped after {dev.counts['published']} buffers{why}", file=sys.stderr
+    )
     return 0
 
 

@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import queue
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -37,6 +38,7 @@ from shared.protocol import (
     Message,
     Topic,
     alive_key,
+    run_key,
     status_key,
 )
 from shared.security import (
@@ -495,6 +497,27 @@ class Bus:
             rp.undeclare()
         if self._own_session:
             self.session.close()
+
+
+def watch_run_end(
+    session: zenoh.Session, prefix: str, vehicle: str, on_end: Callable[[], None]
+) -> Any:
+    """Call ``on_end()`` once when the harness announces the end of the run: its run token
+    (:func:`shared.protocol.run_key`), seen alive, goes away. A token never seen (a deployment
+    without the harness) never ends anything. Returns the subscriber (keep it)."""
+    seen = threading.Event()
+    done = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+        elif seen.is_set() and not done.is_set():
+            done.set()
+            on_end()
+
+    return session.liveliness().declare_subscriber(
+        run_key(prefix, vehicle), on_sample, history=True
+    )
 
 
 def query_json(

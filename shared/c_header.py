@@ -50,6 +50,7 @@ from shared.protocol import (
     alive_key,
     control_key,
     done_key,
+    run_key,
     status_key,
 )
 
@@ -435,6 +436,7 @@ def _topics(layouts: dict[type[Message], Layout]) -> list[str]:
         "/* Keys outside the topic table: printf formats of PREFIX, VEHICLE, NAME. */",
         _define("HIL_DONE_KEY_FMT", f'"{done_key("%s", "%s", "%s")}"', "Done of service NAME"),
         _define("HIL_ALIVE_KEY_FMT", f'"{alive_key("%s", "%s", "%s")}"', "liveliness token"),
+        _define("HIL_RUN_KEY_FMT", f'"{run_key("%s", "%s")}"', "the harness's run token"),
         _define("HIL_STATUS_KEY_FMT", f'"{status_key("%s", "%s", "%s")}"', "JSON status query"),
         _define("HIL_CONTROL_KEY_FMT", f'"{control_key("%s", "%s", "%s")}"', "run control"),
     ]

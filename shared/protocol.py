@@ -877,6 +877,13 @@ def alive_key(prefix: str, vehicle: str, service: str) -> str:
     return f"{prefix}/{vehicle}/alive/{service}"
 
 
+def run_key(prefix: str, vehicle: str) -> str:
+    """Liveliness token the harness holds while a run is on: it goes away when the run is over
+    (after the last statuses were collected) or when the harness dies. A device watches it
+    to stop on its own (docs/protocol.md, "End of the run")."""
+    return f"{prefix}/{vehicle}/run"
+
+
 def status_key(prefix: str, vehicle: str, service: str) -> str:
     """Queryable key answering ``service``'s counters as JSON."""
     return f"{prefix}/{vehicle}/status/{service}"

@@ -118,6 +118,7 @@ def service_role(spec: ServiceSpec) -> Role:
         ),
         answer=(f"status/{spec.name}", "control/faults"),
         token=(f"alive/{spec.name}",),
+        watch=("run",),  # the harness's run token: its going is the end of the run
     )
 
 
@@ -151,7 +152,10 @@ def tool_role(name: str) -> Role:
     """A read-only tool: every topic, liveliness and status, and the router's admin-space
     summary (the recorder's round trip, hil/observe/recorder.py); it puts nothing."""
     return Role(
-        name=name, subscribe=("**",), query=("status/*", "@/*/router"), watch=("alive/*",)
+        name=name,
+        subscribe=("**",),
+        query=("status/*", "@/*/router"),
+        watch=("alive/*", "run"),
     )
 
 
@@ -163,6 +167,7 @@ def device_role(name: str) -> Role:
         put=tuple(t.suffix for t in TOPICS.values() if t.publisher == name),
         subscribe=tuple(t.suffix for t in TOPICS.values() if not t.truth and t.name != "tick"),
         token=(f"alive/{name}",),
+        watch=("run",),
     )
 
 

@@ -72,9 +72,11 @@ def test_external_acquisition_device_closes_the_loop(tmp_path: Path, no_orphans:
                 assert check.wait(timeout=60) == 0, (tmp_path / "check.log").read_text()
                 assert mon.wait(timeout=60) == 0
             assert launcher.wait(timeout=120) == 0, launcher_log.read_text()
-            assert dev.poll() is None, "the device must outlive the run (it is not ours to stop)"
+            # The launcher never stops it: the device leaves when the run token goes away.
+            assert dev.wait(timeout=60) == 0, (tmp_path / "device.log").read_text()
     finally:
         stop(launcher)
+    assert "(the run is over)" in (tmp_path / "device.log").read_text()
     report = (tmp_path / "check.log").read_text()
     assert "FAIL" not in report
     for what in (

@@ -72,8 +72,10 @@ def test_loop_closes_across_network_namespaces(tmp_path: Path, no_orphans: None)
                 assert time.monotonic() < deadline, dep.logs_tail()
                 time.sleep(0.2)
             assert launcher.returncode == 0, dep.logs_tail()
-            for name in (*REMOTE, "device"):
+            for name in REMOTE:
                 assert dep.procs[name].poll() is None, dep.logs_tail()  # they outlive the run
+            # The reference device leaves when the harness withdraws its run token.
+            assert dep.procs["device"].wait(timeout=60) == 0, dep.logs_tail()
     m = json.loads((out / "metrics.json").read_text())
     print(f"netns run: t_a_s={m['t_a_s']} t_b_s={m['t_b_s']} "
           f"time_in_cone_frac={m['time_in_cone_frac']:.3f} loc_rmse_m={m['loc_rmse_m']}")

@@ -256,6 +256,7 @@ class Launcher:
                 self.opts.before_stop()
             while router.drain(0.0) is not None:
                 pass
+            router.announce_end()  # statuses in: devices and twins may stop (docs/protocol.md)
             pids = {n: p.pid for n, p in self.spawner.procs.items()}
             for n, st in statuses.items():
                 pids.setdefault(n, int(st.get("pid", 0)))

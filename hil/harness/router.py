@@ -19,7 +19,7 @@ import zenoh
 
 from hil.harness.options import Progress, RunError
 from shared.bus import Bus, BusConfig, session_locators
-from shared.protocol import alive_key
+from shared.protocol import alive_key, run_key
 
 ALIVE_EVENT = "\x00alive"
 """Tag of a liveliness change in :attr:`Router.inbox` (the payload is the service name)."""
@@ -60,6 +60,17 @@ class Router:
         self._alive_sub: Any = self.bus.session.liveliness().declare_subscriber(
             alive_key(self.prefix, self.vehicle, "*"), self._on_alive, history=True
         )
+        # Held while the run is on; devices stop on its going (docs/protocol.md, "End of the
+        # run"). It also goes when this process dies: a device never outlives its harness.
+        self._run_token: Any = self.bus.session.liveliness().declare_token(
+            run_key(self.prefix, self.vehicle)
+        )
+
+    def announce_end(self) -> None:
+        """The run is over: withdraw the run token (once; the statuses are collected)."""
+        token, self._run_token = self._run_token, None
+        if token is not None:
+            token.undeclare()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
