@@ -37,7 +37,6 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import ndtri
 
 from shared.config import ConfigError, from_mapping, require, to_mapping
 from shared.names import SERVICES
@@ -301,6 +300,9 @@ def _jitter_ms(imp: Impairment, u: float) -> float:
     if imp.jitter == "uniform":
         return j * (2.0 * u - 1.0)
     if imp.jitter == "normal":
+        # Imported here: tools that only parse impairments (hil fault) load no scipy.
+        from scipy.special import ndtri
+
         return j * float(ndtri(min(max(u, 1e-12), 1.0 - 1e-12)))
     return -j * math.log1p(-u)  # exponential, mean j
 

@@ -73,3 +73,14 @@ def test_no_class_of_the_harness_over_300_lines() -> None:
                 if n > 300:
                     long.append(f"{path.relative_to(REPO)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, long
+
+
+def test_service_wiring_read_from_the_sources_is_the_classes() -> None:
+    """services.registry.service_wiring reads INPUTS/OUTPUTS/SAME_TICK/PREV_TICK from each
+    service's source (hil keys needs them without the numerics): the same as the classes."""
+    from services.registry import WIRING_FIELDS, service_class, service_wiring
+    from shared.names import SERVICES
+
+    for name in SERVICES:
+        cls = service_class(name)
+        assert service_wiring(name) == {f: tuple(getattr(cls, f)) for f in WIRING_FIELDS}

@@ -96,9 +96,10 @@ NUMERICS = ("scipy", "osqp", "filterpy", "matplotlib")
 DECODES_ARRAYS = {"echo", "pub", "monitor"}
 """Verbs that decode messages with array fields (AcqBuffer samples, tracks): numpy is theirs."""
 
-ZENOH_VIA_BUS = {"router"}
-"""Verbs whose numpy comes only with Zenoh's session code: shared.bus imports shared.protocol,
-whose message classes are numpy arrays (nothing of it is decoded by the verb)."""
+ZENOH_VIA_BUS = {"router", "fault", "keys"}
+"""Verbs whose numpy comes only with the protocol's topic table: shared.bus and shared.security
+import shared.protocol, whose message classes are numpy arrays (nothing of it is decoded by the
+verb); hil fault's impairment table (shared.faults) is numpy's too. None loads scipy."""
 
 
 def _modules_of_call(argv: list[str], tmp: str) -> tuple[set[str], str]:
@@ -130,12 +131,8 @@ def _modules_of_call(argv: list[str], tmp: str) -> tuple[set[str], str]:
         ("monitor", ["monitor", "--connect", "tcp/127.0.0.1:9", "--once", "0.1"]),
         ("router", ["router", "--listen", "tcp/0.0.0.0:0"]),
         ("scenarios", ["scenarios"]),
-        pytest.param("keys", ["keys", "policy"], marks=pytest.mark.xfail(
-            strict=True, reason="hil.trust.secure.policy_for takes the topic table from the "
-            "services' classes (services/registry), which import their cores")),
-        pytest.param("fault", ["fault", "--connect", "tcp/127.0.0.1:9", "list"],
-                     marks=pytest.mark.xfail(strict=True, reason="hil/commands/fault.py "
-                     "imports the scenario machinery (hil.harness.scenario: every service)")),
+        ("keys", ["keys", "policy"]),
+        ("fault", ["fault", "--connect", "tcp/127.0.0.1:9", "list"]),
     ],
 )  # fmt: skip
 def test_verbs_that_do_not_compute_load_no_numerics(

@@ -32,6 +32,7 @@ from hil.trust.keys import (
     private_folder,
     require_identity,
 )
+from shared.names import SERVICES
 from shared.security import (
     Role,
     SecurityConfig,
@@ -109,12 +110,13 @@ def service_specs() -> list[ServiceSpec]:
     """Every service as the policy sees it, read from the service classes (a new service in
     the registry, ``services/registry.py``, gets its certificate and its rights without
     another change)."""
-    from services.registry import service_classes  # loads every service: only when needed
+    from services.registry import service_wiring  # read from the sources: no numerics
 
-    return [
-        ServiceSpec(n, c.INPUTS, c.OUTPUTS, (*c.SAME_TICK, *c.PREV_TICK))
-        for n, c in service_classes().items()
-    ]
+    specs = []
+    for n in SERVICES:
+        w = service_wiring(n)
+        specs.append(ServiceSpec(n, w["INPUTS"], w["OUTPUTS"], (*w["SAME_TICK"], *w["PREV_TICK"])))
+    return specs
 
 
 def acting_tool_roles() -> list[Role]:
