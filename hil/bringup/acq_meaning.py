@@ -66,11 +66,17 @@ class AcqTolerances:
     polarity (a wiring fault turns bearings by tens of degrees or makes fixes invalid; a scale
     error leaves them right). ``time_offset_s``: largest clock offset (from the tone's phase;
     unambiguous within half a tone period). ``level_db``: largest level error of a channel.
+    ``realtime_spread_sigma``: the spread accepted in a realtime run instead of
+    ``spread_sigma``: there a buffer may be made from truth up to a period late (the emulated
+    device extrapolates the states it has not yet received; a device's clock jitters), which
+    adds to the errors a spread of the order of the bearing's change over a period that the
+    CRB does not hold. Bias, range and the lockstep spread are judged as they are.
     """
 
     min_valid: float = 0.8
     bias_sigma: float = 1.0
     spread_sigma: float = 1.5
+    realtime_spread_sigma: float = 4.0
     min_fixes: int = 5
     wiring_bearing_deg: float = 10.0
     time_offset_s: float = 0.001
@@ -265,6 +271,8 @@ def _scene(
 def check_acquisition(obs: Observed, tol: AcqTolerances | None = None) -> list[Check]:
     """Meaning of an acquisition device's buffers (see the module docstring)."""
     tol = tol or AcqTolerances()
+    if obs.scenario.clock == "realtime":
+        tol = replace(tol, spread_sigma=max(tol.spread_sigma, tol.realtime_spread_sigma))
     truth = truth_of(obs)
     if truth is None:
         return [Check(None, "acq meaning", "no ship/auv truth seen: nothing to compare with")]

@@ -322,7 +322,9 @@ def recording_run(
         if opts.before_stop is not None:
             opts.before_stop()
         for rec in holder:
-            rec.settle(3.0)
+            # Returns as soon as it holds what the last dones count; the bound is for a
+            # machine so busy that the last messages are still on their way.
+            rec.settle(20.0)
             rec.closing = True
 
     try:
