@@ -286,8 +286,9 @@ def test_a_signed_done_that_lies_about_its_counts_is_named_not_waited_for(
     assert "counts that were never put" in str(info.value)
     partial = partial_of(info.value)
     assert partial is not None
-    # The harness refused the signed forged Done(k+1) (a tick not issued yet) and the bare
-    # copy (no MAC where the device signs), and took none of the device's signed messages
-    # as unauthenticated.
-    assert partial.untrusted_by_harness.get("done/controller", 0) == 2, partial
+    # The harness refused the bare copy (no MAC where the device signs) and, when it came
+    # before tick k+1 was issued, the signed forged Done(k+1) too (a tick not issued yet); on
+    # a busy machine it may come after, and is then the lie named above. It took none of the
+    # device's signed messages as unauthenticated.
+    assert partial.untrusted_by_harness.get("done/controller", 0) in (1, 2), partial
     assert not partial.unauthenticated_by_harness, partial.unauthenticated_by_harness
