@@ -129,7 +129,7 @@ def _modules_of_call(argv: list[str], tmp: str) -> tuple[set[str], str]:
         ("echo", ["echo", "fix", "--recording", "{tmp}/r.mcap"]),
         ("pub", ["pub", "thrust", "--connect", "tcp/127.0.0.1:9"]),
         ("monitor", ["monitor", "--connect", "tcp/127.0.0.1:9", "--once", "0.1"]),
-        ("router", ["router", "--listen", "tcp/0.0.0.0:0"]),
+        ("router", ["router", "--listen", "tcp/lab-pc.invalid:0"]),  # refused, never bound
         ("scenarios", ["scenarios"]),
         ("keys", ["keys", "policy"]),
         ("fault", ["fault", "--connect", "tcp/127.0.0.1:9", "list"]),

@@ -96,6 +96,6 @@ def test_secure_router_is_compose_s_router(tmp_path: Path) -> None:
 
 
 def test_router_refuses_to_listen_beyond_loopback_without_keys() -> None:
-    res = run_hil("router", "--listen", "tcp/0.0.0.0:0")
+    res = run_hil("router", "--listen", "tcp/lab-pc.invalid:0")  # refused, never bound
     assert res.returncode == 2
     assert "give --keys DIR" in res.stderr and "Traceback" not in res.stderr
