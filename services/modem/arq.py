@@ -473,11 +473,9 @@ class ArqSender:
             self.transfers[tid] = TxTransfer(tid, kind, fb, seed, t)
             return True
         if rtype == R_COUNTS:
-            saved = json.loads(body)
-            for key in self.counts:
-                value = saved.get(key)
-                if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
-                    self.counts[key] = value
+            saved: dict[str, int] = {}
+            _last_counts(body, saved)
+            self.counts.update((k, v) for k, v in saved.items() if k in self.counts)
             return True
         if rtype not in (R_GROW, R_CLOSE, R_ACKED, R_SENT):
             return True
@@ -971,11 +969,9 @@ class ArqReceiver:
                 key = "transfers_verified" if state == STATE_VERIFIED else "transfers_failed"
                 self.counts[key] += 1
         elif rtype == R_COUNTS:
-            saved = json.loads(body)
-            for key in RECEIVER_JOURNALED_COUNTS:
-                value = saved.get(key)
-                if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
-                    self.counts[key] = value
+            saved: dict[str, int] = {}
+            _last_counts(body, saved)
+            self.counts.update((k, v) for k, v in saved.items() if k in RECEIVER_JOURNALED_COUNTS)
 
     def _tr(self, tid: int) -> RxTransfer:
         tr = self.transfers.get(tid)
@@ -1133,6 +1129,8 @@ class ArqReceiver:
 
 
 def _last_counts(body: bytes, into: dict[str, int]) -> None:
+    """``into`` := the counters of an ``R_COUNTS`` body (non-negative ints only; a body that
+    is not a JSON object leaves ``into`` as it was)."""
     try:
         saved = json.loads(body)
     except ValueError:
