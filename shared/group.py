@@ -20,7 +20,10 @@ containers with intra-process communication, dora's operators sharing one runtim
   the other in publishing order. No member is re-entered in the middle of its own step, and
   no delivery is nested inside another, so a message is handled exactly as it would be on
   arrival in a process of its own: in lockstep the Done put-count rule then gives the same
-  inputs to every step, and the series is bit-identical to the all-separate layout.
+  inputs to every step, and the series is bit-identical to the all-separate layout;
+* the Zenoh puts made under that lock are held and sent back to back when it is released
+  (:meth:`LocalLinks.put`), in publishing order: the dozen puts of a lockstep tick leave in
+  one or two batches instead of waking Zenoh's threads (and the receiver's) a dozen times.
 
 ``services/group.py`` is the entry point (``python -m services.group NAME=CONFIG ...``); the
 launcher starts it for each group of ``hil run --group`` or the scenario's ``processes``.
@@ -79,6 +82,13 @@ class LocalLinks:
         self.readers: dict[str, list[tuple[str, Handler]]] = {}
         self._queue: deque[tuple[Handler, str, bytes]] = deque()
         self.delivered = 0
+        # Zenoh puts made under the lock, sent together once it is released (:meth:`put`):
+        # the dones, then the data.
+        self._outbox: list[tuple[Callable[[bytes], None], bytes]] = []
+        self._outbox_first: list[tuple[Callable[[bytes], None], bytes]] = []
+        self.held = False
+        self.sent = 0
+        self.flushes = 0
 
     def add_reader(self, key: str, tag: str, handler: Handler) -> None:
         self.readers.setdefault(key, []).append((tag, handler))
@@ -96,6 +106,38 @@ class LocalLinks:
             self.delivered += 1
             handler(tag, payload)  # Runner._deliver: catches its own exceptions
 
+    def put(self, send: Callable[[bytes], None], payload: bytes, done: bool = False) -> None:
+        """A Zenoh put of a member: held while the group's lock is, else sent at once.
+
+        Why: every put wakes Zenoh's tx thread and, on the far side, the receiving thread
+        (~100 us of CPU each on these VMs, docs/performance.md), and one lockstep tick of a
+        group makes a dozen puts spread over its steps; held, they leave back to back when
+        the lock is released. The dones (``done``) go first, each key's messages in
+        publishing order: nobody outside takes a done to mean its data has arrived (a
+        reader waits for the counts it announces, docs/protocol.md), and the harness, whose
+        clock needs only the dones, issues the next tick before it takes in the data it
+        records, so that work overlaps the group's next tick instead of preceding it."""
+        if self.held:
+            (self._outbox_first if done else self._outbox).append((send, payload))
+        else:
+            send(payload)
+            self.sent += 1
+
+    def flush(self) -> None:
+        """Send every held put, dones first (the outermost holder, after :meth:`drain`). A
+        put that fails (a session closing) is logged and the rest still go."""
+        if not self._outbox and not self._outbox_first:
+            return
+        outbox = self._outbox_first + self._outbox
+        self._outbox, self._outbox_first = [], []
+        self.flushes += 1
+        for send, payload in outbox:
+            try:
+                send(payload)
+            except zenoh.ZError as exc:
+                log.warning("group: a put failed: %s", exc)
+            self.sent += 1
+
 
 class GroupLock:
     """The group's one lock (reentrant): on the outermost release it first drains the links,
@@ -109,6 +151,7 @@ class GroupLock:
     def __enter__(self) -> GroupLock:
         self._lock.acquire()
         self._depth += 1
+        self._links.held = True
         return self
 
     def __exit__(
@@ -120,8 +163,11 @@ class GroupLock:
         try:
             if self._depth == 1:
                 self._links.drain()  # each delivery takes this lock again (depth 2): no drain
+                self._links.flush()
         finally:
             self._depth -= 1
+            if self._depth == 0:
+                self._links.held = False
             self._lock.release()
 
 
@@ -132,8 +178,19 @@ class _GroupPublisher(TopicPublisher):
         super().__init__(bus, topic)
         self._links = bus.links
 
+    def _zenoh_put(self, payload: bytes) -> None:
+        att = self._bus.attachment(self.key, payload)
+        if att is None:
+            self._pub.put(payload)
+        else:
+            self._pub.put(payload, attachment=att)
+
     def put_raw(self, payload: bytes) -> None:
-        super().put_raw(payload)
+        # Counted now (the member's done, put after it, counts it); sent with the group's
+        # other puts once the lock is released (LocalLinks.put).
+        self._links.put(self._zenoh_put, payload)
+        self.put_count += 1
+        self._bus.counters.published[self.topic.name] += 1
         self._links.send(self.key, payload)
 
 
@@ -152,7 +209,7 @@ class GroupBus(Bus):
         return pub
 
     def put_key(self, key: str, payload: bytes) -> None:
-        super().put_key(key, payload)
+        self.links.put(lambda p: Bus.put_key(self, key, p), payload, done=True)
         self.links.send(key, payload)
 
     def subscribe_direct(self, key: str, tag: str, handler: Handler) -> None:
@@ -327,7 +384,11 @@ def _serve(label: str, group: Group, runners: Sequence[Runner]) -> int:
         for r in runners:
             r.close()
         group.close()
-    log.info("group %s stopped (%d messages handed over in memory)", label, group.links.delivered)
+    links = group.links
+    log.info(
+        "group %s stopped (%d messages handed over in memory; %d Zenoh puts, %d flushes of "
+        "held puts)", label, links.delivered, links.sent, links.flushes,
+    )
     return 1 if died else 0
 
 

@@ -26,7 +26,9 @@ import enum
 import functools
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -146,8 +148,17 @@ class Done(Message):
         default_factory=lambda: np.zeros(0, np.uint32)
     )
 
-    def counts(self) -> dict[int, int]:
-        return {int(i): int(c) for i, c in zip(self.topic_ids, self.put_counts, strict=True)}
+    def counts(self) -> Mapping[int, int]:
+        """Put count per topic id (read-only; made once per Done: a lockstep tick asks it of
+        every done several times, in the services and in the harness)."""
+        cached = self.__dict__.get("_counts")
+        if cached is None:
+            ids, counts = self.topic_ids.tolist(), self.put_counts.tolist()
+            if len(ids) != len(counts):
+                raise ValueError(f"{len(ids)} topic ids but {len(counts)} put counts")
+            cached = MappingProxyType(dict(zip(ids, counts, strict=True)))
+            object.__setattr__(self, "_counts", cached)  # frozen: a cache, not a field
+        return cached
 
     def __eq__(self, other: object) -> bool:
         return _eq_with_arrays(self, other)

@@ -436,6 +436,11 @@ class Runner:
                 self.bus.publisher(TOPICS[name]).resume(count, seq)
         self._last_step_s = 0.0
         self._cpu0 = time.process_time()
+        # CPU seconds of this thread inside the service's own step (its cores and its
+        # publishing), beside the process's cpu_s: the rest is the runtime's intake
+        # (decode, checks, barrier) and the process's other threads (hil bench's breakdown).
+        self._step_cpu_s = 0.0
+        self._steps = 0
         self._expect: dict[str, type[Message]] = {n: TOPICS[n].message for n in service_cls.INPUTS}
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
         self.clock = RealtimeClock(runtime)
@@ -464,6 +469,8 @@ class Runner:
             "tick": self.barrier.stepped,
             "clock": self.runtime.clock,
             "cpu_s": time.process_time() - self._cpu0,
+            "step_cpu_s": self._step_cpu_s,
+            "steps": self._steps,
             "epoch_monotonic": self.epoch,
             # Realtime: this service's time on the run's clock when it answered. Host-free
             # (monotonic clocks differ between hosts): the clock master and `hil monitor`
@@ -597,6 +604,7 @@ class Runner:
 
     def _step(self, t_s: float, k: int) -> None:
         self.bus.now_s = self._last_step_s = t_s  # the fault layer's send time
+        c0 = time.thread_time()
         try:
             self.service.step(t_s, k)
         except Exception:
@@ -604,6 +612,8 @@ class Runner:
             self.bus.counters.extra["step_errors"] = (
                 self.bus.counters.extra.get("step_errors", 0) + 1
             )
+        self._step_cpu_s += time.thread_time() - c0
+        self._steps += 1
 
     def _lockstep_advance(self) -> None:
         barrier = self.barrier

@@ -27,7 +27,7 @@ without TLS (docs/protocol.md, "Message authentication").
 
 from __future__ import annotations
 
-import hashlib
+import functools
 import hmac
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -422,16 +422,21 @@ TOOL = "tool"
 """The sender name of the run's tools (``hil fault``) on ``control/*``."""
 
 
+@functools.lru_cache(maxsize=256)
 def sender_key(secret: bytes, sender: str) -> bytes:
     """The MAC key of ``sender``, derived from the run's ``secret`` (HMAC-SHA256 of the
-    sender's name): a device can be given its own key without the run's secret."""
-    return hmac.new(secret, b"hil-run-key\x00" + sender.encode(), hashlib.sha256).digest()
+    sender's name): a device can be given its own key without the run's secret.
+
+    Cached: every put and every check needs one, from the same few senders (a run has a
+    dozen); the cache holds derived keys only as long as the process that derived them."""
+    return hmac.digest(secret, b"hil-run-key\x00" + sender.encode(), "sha256")
 
 
 def mac_tag(key: bytes, key_expr: str, payload: bytes) -> bytes:
     """The 16-byte tag of ``payload`` put on ``key_expr``: HMAC-SHA256 over the key
     expression, a zero byte and the payload, truncated."""
-    return hmac.new(key, key_expr.encode() + b"\x00" + payload, hashlib.sha256).digest()[:MAC_BYTES]
+    # hmac.digest: OpenSSL's one-shot HMAC, without the Python HMAC object of hmac.new.
+    return hmac.digest(key, key_expr.encode() + b"\x00" + payload, "sha256")[:MAC_BYTES]
 
 
 def mac_attachment(key: bytes, sender: str, key_expr: str, payload: bytes) -> bytes:

@@ -405,7 +405,8 @@ def test_the_common_status_fields_are_documented() -> None:
 
     common = _status_rows("README")
     answered = set(Counters().snapshot("x")) | {
-        "zid", "peers", "tick", "clock", "cpu_s", "epoch_monotonic", "t_now_s",
+        "zid", "peers", "tick", "clock", "cpu_s", "step_cpu_s", "steps", "epoch_monotonic",
+        "t_now_s",
         "faults", "fault_events",
     }  # fmt: skip
     assert answered <= set(common), answered - set(common)

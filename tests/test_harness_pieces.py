@@ -148,7 +148,8 @@ def test_lockstep_stops_at_once_naming_a_silent_service_that_is_gone() -> None:
     _services(clock, bus, seen, silent="localizer")
     with pytest.raises(RunError, match=r"stalled at tick 0 .*no done from localizer.*not alive"):
         clock.run(bus, 20, _NoFaults())  # type: ignore[arg-type]
-    assert seen == [0]
+    assert seen == [0, 0]  # tick 0, and once more after TICK_RESEND_S (lockstep.py)
+    assert clock.resends == 1
 
 
 # -- the collector ------------------------------------------------------------------------------

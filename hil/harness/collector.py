@@ -32,6 +32,8 @@ class Collector:
         self.guard = guard
         self.present_s = present_s
         self.recorded: dict[str, list[bytes]] = {t: [] for t in RECORDED}
+        self.taken = 0
+        """Messages taken in, refused ones included (hil bench: messages per tick)."""
 
     def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
         """Take in every recorded topic of the run on ``bus`` (the router's session)."""
@@ -39,6 +41,7 @@ class Collector:
             bus.subscribe_direct(TOPICS[name].key(prefix, vehicle), name, self._on_recorded)
 
     def _on_recorded(self, topic: str, payload: bytes) -> None:
+        self.taken += 1
         code = self.guard.recorded(topic, payload, self.present_s())
         if code:
             self.guard.refuse(topic, code)
@@ -58,24 +61,34 @@ class Collector:
         return True
 
     def last_auv_state(self) -> AuvState | None:
-        """The last AUV state recorded (a restarted plant resumes from it), if it decodes."""
-        if not self.recorded["auv_truth"]:
-            return None
-        try:
-            return decode(self.recorded["auv_truth"][-1], AuvState)
-        except DecodeError:
-            return None
+        """The last plausible AUV state recorded (a restarted plant resumes from it)."""
+        for payload in reversed(self.recorded["auv_truth"]):
+            try:
+                msg = decode(payload, AuvState)
+            except DecodeError:
+                continue
+            if self.guard.decoded(msg) is None:
+                return msg
+        return None
 
     def messages(self) -> tuple[dict[str, list[Any]], int]:
-        """Every recorded payload decoded, per topic, and how many did not decode."""
+        """Every recorded payload decoded, per topic, and how many did not decode. A decoded
+        message that cannot be genuine (:meth:`HarnessGuard.decoded`) is left out and
+        counted as untrusted, as if refused on arrival."""
         messages: dict[str, list[Any]] = {}
         bad = 0
         for name, payloads in self.recorded.items():
             out = []
             for p in payloads:
                 try:
-                    out.append(decode(p, TOPICS[name].message))
+                    msg = decode(p, TOPICS[name].message)
                 except DecodeError:
                     bad += 1
+                    continue
+                code = self.guard.decoded(msg)
+                if code:
+                    self.guard.refuse(name, code)
+                    continue
+                out.append(msg)
             messages[name] = out
         return messages, bad

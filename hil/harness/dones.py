@@ -4,6 +4,7 @@ the run read how far each service has gone and how much it has put on the wire."
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from typing import Any
 
 from services.registry import service_classes
@@ -28,7 +29,7 @@ class DoneBoard:
         d = self.dones[name]
         return -1 if d is None else d.tick
 
-    def counts_of(self, name: str) -> dict[int, int]:
+    def counts_of(self, name: str) -> Mapping[int, int]:
         """Per topic id, how many messages ``name`` had put by its last done (zeros before
         its first)."""
         d = self.dones[name]

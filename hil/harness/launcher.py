@@ -289,6 +289,12 @@ class Launcher:
             restarts=dict(supervision.supervisor.restarts),
             service_events=list(supervision.supervisor.events),
             retired_statuses=supervision.retired,
+            harness_messages={
+                "recorded_in": self.collector.taken,
+                "dones_in": self.clock.dones_taken,
+                "ticks_out": ticks if self.sc.clock == "lockstep" else 0,
+                "ticks_resent": self.clock.resends,
+            },
         )
 
     def _partial_record(self) -> RunRecord:

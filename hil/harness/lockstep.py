@@ -35,6 +35,12 @@ log = logging.getLogger(__name__)
 SLOW_REPORT_S = 2.0
 """Lockstep: a tick waiting this long for a service names it on the progress line."""
 
+TICK_RESEND_S = 1.0
+"""Lockstep: a tick still waited for after this long is published once more. A service takes
+a repeat of the tick it waits for as nothing new (``shared/runtime.py``), so the repeat costs
+nothing, and it recovers a tick that a service missed (seen once in hundreds of runs on a
+loaded machine: a run stalled at tick 0 with every service alive)."""
+
 
 class TickSupervisor(Protocol):
     """What the clock asks of the service supervisor (:mod:`hil.harness.supervision`)."""
@@ -101,6 +107,10 @@ class LockstepClock:
         self._k_next = -1
         self._auto_last = -1
         self._tick_pub: TopicPublisher | None = None
+        self.dones_taken = 0
+        """Dones taken in, refused ones included (hil bench: messages per tick)."""
+        self.resends = 0
+        """Ticks published again (:data:`TICK_RESEND_S`)."""
 
     def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
         """Take in every service's dones on ``bus`` (the router's session)."""
@@ -121,6 +131,7 @@ class LockstepClock:
             return
         board = self.board
         with board.lock:
+            self.dones_taken += 1
             prev = board.dones[who]
             bound = max(self.k_issued, self._k_next)
             code = self.guard.done(who, d, prev, bound, self.sc.dt_s)
@@ -141,6 +152,15 @@ class LockstepClock:
         assert self._tick_pub is not None
         self.k_issued = k
         self._tick_pub.publish(ClockTick(seq=0, t_s=k * self.sc.dt_s, tick=k, dt_s=self.sc.dt_s))
+
+    def _resend(self, k: int, pending: list[str]) -> None:
+        """Publish tick k again (see :data:`TICK_RESEND_S`)."""
+        with self.board.lock:
+            if self.k_issued != k:
+                return
+            self.resends += 1
+            self._issue(k)
+        log.info("lockstep: tick %d sent again (no done yet from %s)", k, ", ".join(pending))
 
     def _next(self, k: int, n_ticks: int, auto: bool, supervisor: TickSupervisor) -> None:
         """Prepare and issue tick k+1 from the main thread."""
@@ -163,6 +183,7 @@ class LockstepClock:
         auto = not supervisor.faults_planned
         seen_k, t_issue, last_check = -1, t_wall0, t_wall0
         next_slow = SLOW_REPORT_S
+        resent_k = -1
         while True:
             with self.board.lock:
                 k = self.k_issued
@@ -181,6 +202,9 @@ class LockstepClock:
             if now - last_check > 0.05:
                 last_check = now
                 self._raise_on_death(supervisor, k)
+                if pending and k >= 0 and k != resent_k and now - t_issue > TICK_RESEND_S:
+                    resent_k = k
+                    self._resend(k, pending)
                 if pending:
                     next_slow = self._check_pending(pending, k, now - t_issue, next_slow)
                 else:

@@ -39,6 +39,8 @@ class RunRecord:
     restarts: dict[str, int] = field(default_factory=dict)
     service_events: list[dict[str, Any]] = field(default_factory=list)
     retired_statuses: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    # What the launcher's own session took in and sent: recorded messages, dones, ticks.
+    harness_messages: dict[str, int] = field(default_factory=dict)
 
 
 def attach_partial(exc: BaseException, rec: RunRecord) -> None:

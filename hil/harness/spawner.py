@@ -29,13 +29,22 @@ from shared.names import SERVICES
 from shared.protocol import AuvState
 from shared.runtime import RuntimeConfig, write_service_config
 
+SINGLE_THREADED_MATH = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Set to 1 in every service process unless the user's environment sets them: the services'
+matrices are a few rows (Kalman, MPC, the plant's 6 DOF), where BLAS threads never pay, and a
+run has a dozen processes on a couple of cores, each with a BLAS pool of one thread per core
+(docs/performance.md, "Settings tried")."""
+
 
 def child_env(extra: dict[str, str]) -> dict[str, str]:
-    """The environment of a service process: ours, ``extra``, and the launcher's pid."""
+    """The environment of a service process: ours, ``extra``, the launcher's pid, and
+    :data:`SINGLE_THREADED_MATH` unless set."""
     env = dict(os.environ)
     env.update(extra)
     env["HIL_PARENT_PID"] = str(os.getpid())
     env.setdefault("PYTHONUNBUFFERED", "1")
+    for name in SINGLE_THREADED_MATH:
+        env.setdefault(name, "1")
     return env
 
 

@@ -271,6 +271,8 @@ STATUS_FIELDS: dict[str, Check] = {
     "tick": integer,
     "clock": text,
     "cpu_s": amount,
+    "step_cpu_s": amount,
+    "steps": count,
     "epoch_monotonic": optional(number),
     "t_now_s": optional(number),
     "waiting_for": counts,

@@ -69,6 +69,7 @@ from hil.harness.launcher import run_scenario
 from hil.harness.options import RunOptions
 from hil.harness.run_record import RunRecord
 from hil.harness.scenario import Scenario, apply_cli, load_scenario
+from hil.studies.proc_stats import ProcSample, per_tick, sample_family
 from shared.names import SERVICES
 from shared.protocol import HEADER, AcqBuffer, Topic
 
@@ -150,18 +151,92 @@ def _scenario(
 
 
 def _run(
-    sc: Scenario, out: Path, trace: bool = False, groups: tuple[tuple[str, ...], ...] = ()
+    sc: Scenario,
+    out: Path,
+    trace: bool = False,
+    groups: tuple[tuple[str, ...], ...] = (),
+    procs: dict[str, dict[int, ProcSample]] | None = None,
 ) -> tuple[RunRecord, float]:
-    """One multi-process run; returns its record and the launcher's CPU seconds during it."""
+    """One multi-process run; returns its record and the launcher's CPU seconds during it.
+    With ``procs``, also every process's ``/proc`` sample when the services are ready
+    (``"ready"``) and before they stop (``"end"``), by pid (this process is the launcher)."""
     cpu: dict[str, float] = {}
 
     def ready(_locator: str) -> None:
         cpu["t0"] = time.process_time()
+        if procs is not None:
+            procs["ready"] = sample_family(os.getpid())
+
+    def end() -> None:
+        if procs is not None:
+            procs["end"] = sample_family(os.getpid())
 
     env = {"HIL_TRACE": "1"} if trace else {}
-    opts = RunOptions(out_dir=out, progress=False, service_env=env, on_ready=ready, groups=groups)
+    opts = RunOptions(
+        out_dir=out, progress=False, service_env=env, on_ready=ready, groups=groups,
+        before_stop=end,
+    )  # fmt: skip
     rec = run_scenario(sc, opts)
     return rec, time.process_time() - cpu.get("t0", time.process_time())
+
+
+def tick_breakdown(
+    rec: RunRecord, procs: dict[str, dict[int, ProcSample]], inproc_ms: float | None
+) -> dict[str, Any]:
+    """Where one lockstep tick goes: wall time beside the in-process floor; per process its
+    CPU (all threads, ``/proc``), the part in the services' own steps (their ``step_cpu_s``)
+    and its wake-ups; the launcher's CPU, wake-ups and messages in and out; and the totals
+    split into services' steps, runtime + transport (a service process's CPU outside its
+    steps) and harness (the launcher, router included). Per tick throughout, ms of CPU."""
+    ticks = max(rec.ticks, 1)
+    by_pid: dict[int, list[str]] = {}
+    for name in SERVICES:
+        pid = rec.pids.get(name)
+        if pid:
+            by_pid.setdefault(pid, []).append(name)
+    before, after = procs.get("ready", {}), procs.get("end", {})
+    launcher = os.getpid()
+    labelled = {"+".join(names): pid for pid, names in by_pid.items()}
+    labelled["launcher"] = launcher
+    rows = per_tick(
+        {n: before[p] for n, p in labelled.items() if p in before},
+        {n: after[p] for n, p in labelled.items() if p in after},
+        ticks,
+    )
+    steps_ms = {
+        n: sum(float(rec.statuses.get(m, {}).get("step_cpu_s", 0.0)) for m in n.split("+"))
+        / ticks * 1e3
+        for n in labelled
+        if n != "launcher"
+    }
+    for n, v in steps_ms.items():
+        if n in rows:
+            rows[n]["step_cpu_ms"] = round(v, 3)
+    services = [n for n in rows if n != "launcher"]
+    svc_cpu = sum(rows[n]["cpu_ms"] for n in services)
+    steps = sum(rows[n].get("step_cpu_ms", 0.0) for n in services)
+    msgs = rec.harness_messages
+    harness = rows.get("launcher", {})
+    if harness:
+        harness["messages_in"] = round(
+            (msgs.get("recorded_in", 0) + msgs.get("dones_in", 0)) / ticks, 2
+        )
+        harness["messages_out"] = round(msgs.get("ticks_out", 0) / ticks, 2)
+    total = svc_cpu + harness.get("cpu_ms", 0.0)
+    return {
+        "ticks": ticks,
+        "wall_ms": round(rec.wall_s / ticks * 1e3, 3),
+        "inproc_ms": None if inproc_ms is None else round(inproc_ms, 3),
+        "processes": rows,
+        "cpu_ms": {
+            "services_steps": round(steps, 3),
+            "runtime_transport": round(svc_cpu - steps, 3),
+            "harness": round(harness.get("cpu_ms", 0.0), 3),
+            "total": round(total, 3),
+            "per_core": round(total / max(os.cpu_count() or 1, 1), 3),
+        },
+        "wakeups": round(sum(r["wakeups"] for r in rows.values()), 1),
+    }
 
 
 def _cpu_per_sim_s(rec: RunRecord, launcher_cpu_s: float) -> dict[str, float]:
@@ -408,6 +483,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     doc: dict[str, Any] = {
         "quick": quick,
         "machine": {"cpus": os.cpu_count(), "loadavg_start": list(os.getloadavg())},
+        "bench_machine_loop_ns": machine_loop_ns(),
         "durations_s": {"lockstep": lockstep_s, "realtime": realtime_s, "bare_chain": bare_chain_s},
     }
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -423,7 +499,26 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     _measure_layouts(doc, lockstep_s, realtime_s, out_dir, progress)
     _measure_sweep(doc, 3.0 if quick else 30.0, (1,) if quick else (1, 2), out_dir, progress)
     doc["machine"]["loadavg_end"] = list(os.getloadavg())
+    doc["bench_machine_loop_ns_end"] = machine_loop_ns()
     return doc
+
+
+def machine_loop_ns(n: int = 2_000_000) -> float:
+    """ns per iteration of an empty Python loop, best of three: how fast this machine runs
+    Python at this moment, printed beside the figures so that a slow day can be told from a
+    regression (``bench_machine_loop_ns``)."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            pass
+        best = min(best, (time.perf_counter_ns() - t0) / n)
+    return best
+
+
+def _inproc_ms_per_tick(doc: dict[str, Any]) -> float | None:
+    ticks = doc.get("inproc_ticks")
+    return doc["inproc_wall_s"] / ticks * 1e3 if ticks else None
 
 
 def _measure_inproc(doc: dict[str, Any], lockstep_s: float, progress: bool) -> None:
@@ -431,6 +526,7 @@ def _measure_inproc(doc: dict[str, Any], lockstep_s: float, progress: bool) -> N
     _progress(progress, f"in-process reference, {lockstep_s:g} s PD ...")
     ref = run_inproc(_scenario("pd", "lockstep", lockstep_s))
     doc["inproc_wall_s"] = ref.wall_s
+    doc["inproc_ticks"] = ref.ticks
     doc["sim_s_inproc"] = ref.sim_s
     doc["inproc_cpu_us_per_tick"] = {k: round(v / ref.ticks * 1e6, 1) for k, v in ref.cpu_s.items()}
 
@@ -441,7 +537,14 @@ def _measure_lockstep(
     """Lockstep rtf, wall time and CPU per simulated second of ``law`` in separate processes;
     for PD also the overhead over the in-process run (already in ``doc``)."""
     _progress(progress, f"lockstep {law}, {lockstep_s:g} s, separate processes ...")
-    rec, launcher_cpu = _run(_scenario(law, "lockstep", lockstep_s), out_dir / f"lockstep-{law}")
+    procs: dict[str, dict[int, ProcSample]] = {}
+    rec, launcher_cpu = _run(
+        _scenario(law, "lockstep", lockstep_s), out_dir / f"lockstep-{law}", procs=procs
+    )
+    if law == "pd":
+        doc.setdefault("tick_breakdown", {})["separate"] = tick_breakdown(
+            rec, procs, _inproc_ms_per_tick(doc)
+        )
     sfx = "" if law == "pd" else "_mpc"
     doc[f"rtf_lockstep_{law}"] = rec.sim_s / rec.wall_s
     doc[f"wall_lockstep_{law}_s"] = rec.wall_s
@@ -552,8 +655,15 @@ def _measure_layouts(
         if name == "separate":
             continue
         _progress(progress, f"lockstep pd, {lockstep_s:g} s, layout {name} ...")
+        procs: dict[str, dict[int, ProcSample]] = {}
         rec, launcher_cpu = _run(
-            _scenario("pd", "lockstep", lockstep_s), out_dir / f"lockstep-{name}", groups=groups
+            _scenario("pd", "lockstep", lockstep_s),
+            out_dir / f"lockstep-{name}",
+            groups=groups,
+            procs=procs,
+        )
+        doc.setdefault("tick_breakdown", {})[name] = tick_breakdown(
+            rec, procs, _inproc_ms_per_tick(doc)
         )
         _progress(progress, f"realtime pd, {realtime_s:g} s, layout {name} ...")
         rt, _ = _run(
@@ -657,6 +767,27 @@ def _stage_label(a: str, b: str) -> str:
     return x if x == y else f"{x}->{y}"
 
 
+def _breakdown_lines(breakdown: dict[str, Any]) -> list[str]:
+    """The per-tick breakdown of each lockstep layout, one line each (ms per tick)."""
+    if not breakdown:
+        return []
+    lines = [
+        "  lockstep tick (PD), per tick: wall beside the in-process floor; CPU ms in the "
+        "services' steps, runtime + transport, harness; wake-ups; launcher messages in/out",
+        f"  {'layout':<10} {'wall':>7} {'inproc':>7} {'steps':>7} {'rt+tr':>7} {'harness':>7} "
+        f"{'total':>7} {'wakeups':>8} {'in/out':>9}",
+    ]
+    for name, b in breakdown.items():
+        cpu, launcher = b["cpu_ms"], b["processes"].get("launcher", {})
+        io = f"{launcher.get('messages_in', 0):.1f}/{launcher.get('messages_out', 0):.1f}"
+        lines.append(
+            f"  {name:<10} {b['wall_ms']:>7.2f} {_f(b['inproc_ms']):>7} "
+            f"{cpu['services_steps']:>7.2f} {cpu['runtime_transport']:>7.2f} "
+            f"{cpu['harness']:>7.2f} {cpu['total']:>7.2f} {b['wakeups']:>8.1f} {io:>9}"
+        )
+    return lines
+
+
 def table(doc: dict[str, Any]) -> str:
     """The human-readable summary: each measurement, its target and whether it is met."""
     targets = _targets(doc)
@@ -714,6 +845,7 @@ def table(doc: dict[str, Any]) -> str:
         lines.append(f"  {'in-process':<12} {1:>9} {_f(rtf_inproc):>12} {_f(inproc, ' s'):>8}")
         e2e_bare = _f(doc.get("e2e_bare_ms_p50"), " ms"), _f(doc.get("e2e_bare_ms_p99"), " ms")
         lines.append(f"  {'bare chain':<12} {4:>9} {'':>21} {e2e_bare[0]:>9} {e2e_bare[1]:>9}")
+    lines.extend(_breakdown_lines(doc.get("tick_breakdown") or {}))
     for key in ("cpu_s_per_sim_s", "cpu_s_per_sim_s_mpc"):
         cpu = doc.get(key) or {}
         lines.append(
@@ -722,7 +854,9 @@ def table(doc: dict[str, Any]) -> str:
     m = doc.get("machine", {})
     lines.append(
         f"  machine: {m.get('cpus')} CPUs, load average {m.get('loadavg_start', [0])[0]:.2f} "
-        f"at start, {m.get('loadavg_end', [0])[0]:.2f} at end"
+        f"at start, {m.get('loadavg_end', [0])[0]:.2f} at end; an empty Python loop "
+        f"{_f(doc.get('bench_machine_loop_ns'))} ns per iteration at start, "
+        f"{_f(doc.get('bench_machine_loop_ns_end'))} at end"
     )
     return "\n".join(lines)
 

@@ -23,7 +23,7 @@ from shared.plausibility import (
     future_dated,
     track_plausible,
 )
-from shared.protocol import HEADER, MAGIC, TOPICS, DecodeError, Done, decode
+from shared.protocol import HEADER, MAGIC, TOPICS, Done
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +37,13 @@ class HarnessGuard:
         self._lock = threading.Lock()  # recorded messages and dones come on Zenoh's thread
 
     def recorded(self, topic: str, payload: bytes, present_s: float | None) -> str | None:
-        """Reject code of a message on a recorded topic, or None to record it.
+        """Reject code of a message on a recorded topic, or None to record it: what must be
+        judged on arrival (its time against the present, its sequence window), from the
+        header alone. What the decoded message says (its track) is judged when the run's
+        messages are decoded (:meth:`decoded`), off the lockstep tick's path.
 
         Malformed payloads are kept (the decoder counts them at the end of the run, as
-        before); a track is checked only for the topics that carry one."""
+        before)."""
         if len(payload) < HEADER.size:
             return None
         magic, _version, _type, seq, t_s = HEADER.unpack_from(payload, 0)
@@ -48,18 +51,19 @@ class HarnessGuard:
             return None
         if future_dated(t_s, present_s):
             return "future_dated"
-        if topic in ("ship_truth", "auv_truth"):
-            try:
-                msg = decode(payload, TOPICS[topic].message)
-            except DecodeError:
-                return None
-            track = getattr(msg, "track", None)
-            if track is not None and not track_plausible(track, msg.t_s):
-                return "track_future"
         with self._lock:
             window = self._seq.setdefault(topic, SeqWindow())
             if not window.accept(seq, t_s, present_s):
                 return "seq_window"
+        return None
+
+    @staticmethod
+    def decoded(msg: Any) -> str | None:
+        """Reject code of a decoded recorded message, or None: a track (truth topics) that
+        reaches beyond the message's own time."""
+        track = getattr(msg, "track", None)
+        if track is not None and not track_plausible(track, msg.t_s):
+            return "track_future"
         return None
 
     def done(self, who: str, d: Done, prev: Done | None, k_issued: int, dt_s: float) -> str | None:
