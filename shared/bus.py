@@ -19,6 +19,7 @@ Every service and the launcher talk through :class:`Bus`. It
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -109,6 +110,65 @@ OpticalFrames never reached the ship modem); a one-thread router lost every mess
 hands ``tx`` over to the thread that runs the callbacks brings that back."""
 
 
+ZENOH_SETTINGS_ENV = "HIL_ZENOH_SETTINGS"
+"""Environment variable with extra Zenoh settings for every session of a run (the launcher's
+children inherit it), as JSON: ``{"config": {"PATH": VALUE, ...}, "publisher": {"express":
+BOOL, "priority": "REAL_TIME"}}``. ``config`` entries go through ``Config.insert_json5``
+after the project's own, so they win; ``publisher`` applies to every topic and done publisher.
+For trying settings (``hil bench --settings``, docs/performance.md), not for a run's meaning:
+an entry that loses messages stalls lockstep like any loss."""
+
+
+def zenoh_settings(text: str | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``config`` and ``publisher`` parts of :data:`ZENOH_SETTINGS_ENV` (``text``: its
+    value; default: the environment's, read now), checked.
+
+    Raises
+    ------
+    ValueError
+        Naming the variable and what is wrong with it.
+    """
+    raw = os.environ.get(ZENOH_SETTINGS_ENV, "") if text is None else text
+    config, publisher = _parse_settings(raw)
+    return dict(config), dict(publisher)
+
+
+@functools.lru_cache(maxsize=8)  # every publisher asks: parse each distinct value once
+def _parse_settings(raw: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    if not raw.strip():
+        return {}, {}
+    where = f"${ZENOH_SETTINGS_ENV}"
+    try:
+        doc = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not JSON: {exc}") from None
+    if not isinstance(doc, dict) or set(doc) - {"config", "publisher"}:
+        raise ValueError(f'{where}: expected an object with "config" and/or "publisher"')
+    config, publisher = doc.get("config", {}), doc.get("publisher", {})
+    if not isinstance(config, dict) or not all(isinstance(k, str) for k in config):
+        raise ValueError(f'{where}: "config" must map Zenoh config paths to values')
+    if not isinstance(publisher, dict) or set(publisher) - {"express", "priority"}:
+        raise ValueError(f'{where}: "publisher" takes only "express" and "priority"')
+    out: dict[str, Any] = {}
+    if "express" in publisher:
+        if not isinstance(publisher["express"], bool):
+            raise ValueError(f'{where}: "publisher.express" must be true or false')
+        out["express"] = publisher["express"]
+    if "priority" in publisher:
+        name = publisher["priority"]
+        prio = getattr(zenoh.Priority, str(name), None)
+        if not isinstance(prio, zenoh.Priority):
+            raise ValueError(f'{where}: "publisher.priority" {name!r} is not a zenoh.Priority')
+        out["priority"] = prio
+    return config, out
+
+
+def publisher_options() -> dict[str, Any]:
+    """Keyword arguments of every topic and done publisher: congestion control BLOCK (no
+    loss), and :data:`ZENOH_SETTINGS_ENV`'s ``publisher`` part."""
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, **zenoh_settings()[1]}
+
+
 def use_zenoh_runtime() -> None:
     """Select :data:`ZENOH_RUNTIME_DEFAULT` unless the environment names a runtime. Only
     effective before this process's first session; inherited by the processes it starts."""
@@ -134,6 +194,12 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         c.insert_json5("transport/unicast/qos/enabled", "false")
     if cfg.security is not None:
         secure_zenoh_config(c, cfg.security)
+    for path, value in zenoh_settings()[0].items():
+        try:
+            c.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as exc:
+            why = str(exc).split(" at /")[0]  # drop zenoh's source location
+            raise ValueError(f"${ZENOH_SETTINGS_ENV}: config {path!r}: {why}") from None
     return c
 
 
@@ -244,9 +310,7 @@ class TopicPublisher:
         self._bus = bus
         self.topic = topic
         self.key = topic.key(bus.cfg.prefix, bus.cfg.vehicle)
-        self._pub = bus.session.declare_publisher(
-            self.key, congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        self._pub = bus.session.declare_publisher(self.key, **publisher_options())
         self._seq = 0
         self.put_count = 0
 
@@ -347,7 +411,7 @@ class Bus:
         pub = self._raw_publishers.get(key)
         if pub is None:
             pub = self._raw_publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
+                key, **publisher_options()
             )
         att = self.attachment(key, payload)
         if att is None:

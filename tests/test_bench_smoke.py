@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hil.studies.bench import CONTEXT_KEYS, KEYS, e2e_from_traces, e2e_stages, table
+from shared.names import SERVICES
 
 
 def test_e2e_from_traces_pairs_buffers_and_commands() -> None:
@@ -79,5 +80,16 @@ def test_hil_bench_quick_json_prints_every_key(tmp_path: Path, no_orphans: None)
     assert doc["e2e_detail"]["acquisition_lag_ms"] == 5.0
     stages = doc["e2e_detail"]["stages_ms"]
     assert stages["n"] > 0 and all(stages[s]["p50_ms"] > 0.0 for s in ("localizer", "controller"))
+    assert doc["bench_machine_loop_ns"] > 0.0 and doc["bench_machine_loop_ns_end"] > 0.0
+    breakdown = doc["tick_breakdown"]
+    assert set(breakdown) == {"separate", "grouped", "all"}
+    for name, b in breakdown.items():
+        assert b["wall_ms"] > 0.0 and b["inproc_ms"] > 0.0, name
+        launcher = b["processes"]["launcher"]
+        # every service's done of every tick reaches the clock, one tick goes out per tick
+        assert launcher["messages_in"] >= len(SERVICES) and launcher["messages_out"] == 1.0
+        assert b["cpu_ms"]["services_steps"] > 0.0 and b["cpu_ms"]["harness"] > 0.0, name
+        assert len(b["processes"]) == {"separate": 7, "grouped": 5, "all": 1}[name] + 1
     text = table(doc)
     assert all(k in text for k in (*KEYS, *CONTEXT_KEYS))
+    assert "lockstep tick (PD), per tick" in text

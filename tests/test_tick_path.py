@@ -15,6 +15,8 @@ from __future__ import annotations
 import os
 import queue
 import threading
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -226,3 +228,145 @@ def test_services_run_single_threaded_math_unless_the_user_says_otherwise(
     env = child_env({})
     assert env["OPENBLAS_NUM_THREADS"] == "1" and env["OMP_NUM_THREADS"] == "3"
     assert set(SINGLE_THREADED_MATH) <= set(env)
+
+
+# -- settings tried in hil bench --settings --------------------------------------------------------
+def test_zenoh_settings_are_checked_and_name_the_variable() -> None:
+    import zenoh
+
+    from shared.bus import ZENOH_SETTINGS_ENV, zenoh_settings
+
+    assert zenoh_settings("") == ({}, {})
+    config, pub = zenoh_settings(
+        '{"config": {"transport/shared_memory/enabled": false},'
+        ' "publisher": {"express": true, "priority": "REAL_TIME"}}'
+    )
+    assert config == {"transport/shared_memory/enabled": False}
+    assert pub == {"express": True, "priority": zenoh.Priority.REAL_TIME}
+    for bad, why in (
+        ("{", "not JSON"),
+        ('{"nope": 1}', '"config" and/or "publisher"'),
+        ('{"publisher": {"reliable": true}}', '"express" and "priority"'),
+        ('{"publisher": {"express": "yes"}}', "true or false"),
+        ('{"publisher": {"priority": "URGENT"}}', "not a zenoh.Priority"),
+        ('{"config": [1]}', "map Zenoh config paths"),
+    ):
+        with pytest.raises(ValueError, match=why) as info:
+            zenoh_settings(bad)
+        assert ZENOH_SETTINGS_ENV in str(info.value)
+
+
+def test_an_unknown_zenoh_setting_stops_the_run_before_anything_starts(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from hil.harness.launcher import run_scenario
+    from hil.harness.options import RunError, RunOptions
+    from shared.bus import ZENOH_SETTINGS_ENV
+
+    monkeypatch.setenv(ZENOH_SETTINGS_ENV, '{"config": {"transport/no_such_key": 1}}')
+    with pytest.raises(RunError, match=r"no_such_key.*unknown key"):
+        run_scenario(load_scenario("nominal"), RunOptions(out_dir=tmp_path, progress=False))
+    assert not (tmp_path / "config").exists()  # no service was configured, none started
+
+
+@pytest.mark.multiproc
+def test_hil_bench_settings_measures_a_setting_beside_nothing_else(
+    tmp_path: Path, no_orphans: None
+) -> None:
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "hil", "bench", "--settings"]
+    bad = subprocess.run([*cmd, "turbo"], capture_output=True, text=True, check=False)
+    assert bad.returncode == 2 and "unknown turbo" in bad.stderr and "lowlatency" in bad.stderr
+    proc = subprocess.run(
+        [*cmd, "no_shared_memory", "--quick", "--json", "--out", str(tmp_path / "b")],
+        capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(proc.stdout.strip().splitlines()[-1])
+    s = doc["settings"]["no_shared_memory"]
+    assert list(doc["settings"]) == ["no_shared_memory"] and s["errors"] == []
+    assert s["env"] == {"config": {"transport/shared_memory/enabled": False}}
+    assert s["e2e_ms_p50"] > 0.0 and s["lockstep_all_ms_per_tick"] > 0.0
+    assert s["large_delivered"] == 20 and s["lockstep_all_wakeups"] > 0.0
+
+
+# -- a live view that nobody watches takes nothing in -------------------------------------------
+class _FakeSub:
+    def __init__(self, log: list[str]) -> None:
+        self.log = log
+
+    def undeclare(self) -> None:
+        self.log.append("undeclare")
+
+
+class _FakeSession:
+    def __init__(self) -> None:
+        self.log: list[str] = []
+
+    def declare_subscriber(self, key: str, handler: Any) -> _FakeSub:
+        self.log.append(f"declare {key}")
+        return _FakeSub(self.log)
+
+
+def test_the_view_subscribes_to_the_run_only_while_a_client_watches() -> None:
+    from hil.observe.foxglove.live import LiveView
+
+    live = LiveView(prefix="p", vehicle="v")
+    live.viewer(1, 10, True)  # before joining the run: remembered
+    session = _FakeSession()
+    with live._demand:
+        live._session = session  # type: ignore[assignment]
+        live._follow_demand()
+    assert session.log == ["declare p/v/**"]
+    live.viewer(1, 11, True)
+    live.viewer(1, 10, False)
+    assert session.log == ["declare p/v/**"]  # one channel still watched
+    live.viewer(1, 11, False)
+    assert session.log == ["declare p/v/**", "undeclare"]
+    live.viewer(2, 10, True)
+    assert session.log[-1] == "declare p/v/**" and live.attached == 2
+    with live._demand:
+        live._viewers.clear()
+        live._follow_demand()
+    assert session.log[-1] == "undeclare"
+
+
+def test_a_client_that_goes_away_is_no_longer_a_viewer() -> None:
+    import asyncio
+    import json
+    import time
+
+    import websockets
+
+    from hil.observe.foxglove.live import LiveView
+
+    live = LiveView(port=0)
+    live.serve()
+    try:
+
+        async def watch_then_leave() -> int:
+            url = f"ws://127.0.0.1:{live.port}"
+            async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+                while True:
+                    doc = json.loads(await asyncio.wait_for(ws.recv(), 30.0))
+                    if doc["op"] == "advertise":
+                        break
+                first = doc["channels"][0]["id"]
+                await ws.send(json.dumps(
+                    {"op": "subscribe", "subscriptions": [{"id": 1, "channelId": first}]}
+                ))  # fmt: skip
+                deadline = time.monotonic() + 30.0
+                while not live._viewers and time.monotonic() < deadline:
+                    await asyncio.sleep(0.02)
+                return len(live._viewers)
+
+        assert asyncio.run(watch_then_leave()) == 1
+        deadline = time.monotonic() + 30.0
+        while live._viewers and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert live._viewers == set()
+    finally:
+        live.close()

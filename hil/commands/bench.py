@@ -6,6 +6,7 @@ import argparse
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 from hil.commands import COMMANDS
 from hil.commands.common import nonempty_path
@@ -23,11 +24,28 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         ),
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.add_argument("--quick", action="store_true", help="short runs (smoke test): 10 s, 200 hops")
+    p.add_argument("--quick", action="store_true", help="short runs (smoke test): 4 s, 200 hops")
     p.add_argument(
         "--out", type=nonempty_path, help="folder for the runs' logs (default: runs/bench-<time>)"
     )
+    p.add_argument(
+        "--settings",
+        nargs="?",
+        const="all",
+        metavar="NAME[,NAME...]",
+        help=(
+            "instead of the bench: try Zenoh and process settings against the default, "
+            "alternated over two rounds of 15 s (realtime latency, lockstep --group all per tick, "
+            "20 x 100 KB delivered); names: " + ", ".join(_setting_names()) + " (default all)"
+        ),
+    )
     p.set_defaults(func=run)
+
+
+def _setting_names() -> list[str]:
+    from hil.studies.bench_settings import SETTINGS
+
+    return list(SETTINGS)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.studies.bench import measure, table
 
     out = args.out or default_out("bench")
+    if args.settings is not None:
+        return _run_settings(args, out)
     try:
         doc = measure(args.quick, out, progress=not args.json)
     except (RunError, RuntimeError, subprocess.SubprocessError) as exc:
@@ -49,4 +69,24 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(table(doc))
         print(f"  logs in {out}/")
+    return 0
+
+
+def _run_settings(args: argparse.Namespace, out: Path) -> int:
+    from hil.studies.bench_settings import SETTINGS, measure_settings, settings_table
+
+    names = tuple(SETTINGS) if args.settings == "all" else tuple(args.settings.split(","))
+    unknown = [n for n in names if n not in SETTINGS]
+    if unknown:
+        print(
+            f"hil bench: --settings: unknown {', '.join(unknown)}; one of {', '.join(SETTINGS)}",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        doc = measure_settings(args.quick, out, progress=not args.json, names=names)
+    except KeyboardInterrupt:
+        print("hil bench: interrupted; every process has been stopped", file=sys.stderr)
+        return 130
+    print(json.dumps(doc) if args.json else settings_table(doc))
     return 0

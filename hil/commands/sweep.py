@@ -48,7 +48,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--group",
         action="append",
         metavar="NAME,NAME[,...]|all",
-        help="process groups for every run, as `hil run --group` (repeatable)",
+        help="process groups for every run, as `hil run --group` (repeatable; default: "
+        "each run's services in one process, but those with service faults)",
+    )
+    p.add_argument(
+        "--separate",
+        action="store_true",
+        help="one process per service in every run (slower: the runs' metrics are the same "
+        "in every layout, docs/architecture.md)",
     )
     p.add_argument(
         "--metrics",
@@ -83,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         out = args.out or Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
         build_grid(base, sets, laws, [seed0], args.duration)  # validate before anything runs
         run_args: list[str] = []
+        if args.group and args.separate:
+            raise ValueError("--group and --separate: choose one")
         if args.group:
             from hil.harness.scenario import normalize_groups
 
@@ -106,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
             metrics=metrics,
             progress=not args.quiet,
             run_args=run_args,
+            separate=args.separate,
         )
     except KeyboardInterrupt:
         print("hil sweep: interrupted; every run has been stopped", file=sys.stderr)

@@ -39,7 +39,7 @@ from hil.harness.status import collect_status, query_status, wait_mesh
 from hil.harness.supervision import Supervision
 from hil.trust.guard import HarnessGuard, count_lies
 from hil.trust.run_keys import RunSecret
-from shared.bus import BusConfig
+from shared.bus import BusConfig, zenoh_config
 from shared.names import SERVICES
 
 if TYPE_CHECKING:
@@ -235,6 +235,10 @@ class Launcher:
         # The offload journals of an earlier run in this directory are not this run's.
         shutil.rmtree(self.opts.out_dir / "offload", ignore_errors=True)
         try:
+            try:  # a bad $HIL_ZENOH_SETTINGS would stop every process of the run: say it once
+                zenoh_config(BusConfig())
+            except ValueError as exc:
+                raise RunError(str(exc)) from None
             self.run_secret = RunSecret(self.opts.external)
             self.spawner.extra_env = self.run_secret.child_env()
             if self.opts.secure:

@@ -35,17 +35,26 @@ the numbers reached):
   (``rtf_lockstep_grouped``, ``rtf_lockstep_all``; ``rtf_lockstep_pd`` is ``separate``) and
   the realtime sense-to-actuate p50/p99 (``e2e_ms_p50_grouped``, ``e2e_ms_p99_all``, ...), in
   ``layouts`` with the number of processes; the ratios ``group_all_over_inproc`` (lockstep wall
-  of ``all`` over the in-process run), ``e2e_over_bare`` and ``e2e_grouped_over_bare``
-  (realtime e2e median of ``separate`` / ``grouped`` over the bare chain's);
+  of ``all`` over the in-process run), ``e2e_over_bare``, ``e2e_grouped_over_bare`` and
+  ``e2e_all_over_bare`` (realtime e2e median of ``separate`` / ``grouped`` / ``all`` over the
+  bare chain's);
+* ``tick_breakdown``: per lockstep layout (``separate``, ``grouped``, ``all``), where one tick
+  goes (:func:`tick_breakdown`): wall ms beside the in-process floor; per process (the
+  launcher's too) CPU ms from ``/proc`` (all threads), the part inside the services' own steps
+  (their ``step_cpu_s``), wake-ups (context switches) and threads; the launcher's messages in
+  and out; the totals cut into services' steps, runtime + transport and harness;
 * ``sweep_sim_s_per_wall_s_jobs1`` / ``_jobs2``: `hil sweep` throughput, simulated seconds per
-  wall second of the whole sweep (start-up, shut-down and plots included), 4 runs of 30 s, and
+  wall second of the whole sweep (start-up, shut-down and plots included), 4 runs of 30 s in
+  the sweep's default layout (each run's services in one process), and
   ``sweep_jobs2_speedup``, their ratio;
+* ``bench_machine_loop_ns`` (and ``_end``): ns per iteration of an empty Python loop at the
+  start and the end, so that a slow machine can be told from a regression;
 * ``platform``: the machine's own scheduling noise with no Zenoh and no project code (a process
   sleeping 1 ms in a loop: gaps over 5 ms per second, longest gap), which bounds every p99 and
   deadline figure above.
 
-``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (10 s
-lockstep runs, 200 hops, 5 s realtime, a sweep of 2 runs of 3 s) for a smoke test.
+``--json`` prints one JSON object with those keys; ``--quick`` shortens everything (4 s
+lockstep and realtime runs, 200 hops, a sweep of 2 runs of 3 s) for a smoke test.
 Benchmarks print numbers: nothing here asserts a time.
 """
 
@@ -103,6 +112,7 @@ KEYS = (
     "e2e_grouped_over_bare",
     "e2e_ms_p50_all",
     "e2e_ms_p99_all",
+    "e2e_all_over_bare",
     "sweep_sim_s_per_wall_s_jobs1",
     "sweep_sim_s_per_wall_s_jobs2",
     "sweep_jobs2_speedup",
@@ -475,11 +485,11 @@ def _bare(args: list[str], timeout_s: float) -> dict[str, Any]:
 
 def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]:
     """Run every measurement; returns the JSON document (keys :data:`KEYS` and context)."""
-    lockstep_s = 10.0 if quick else 100.0
-    realtime_s = 5.0 if quick else 60.0
+    lockstep_s = 4.0 if quick else 100.0
+    realtime_s = 4.0 if quick else 60.0
     n_hops = 200 if quick else 2000
-    bare_chain_s = 5.0 if quick else 30.0
-    stall_s = 3.0 if quick else 10.0
+    bare_chain_s = 3.0 if quick else 30.0
+    stall_s = 2.0 if quick else 10.0
     doc: dict[str, Any] = {
         "quick": quick,
         "machine": {"cpus": os.cpu_count(), "loadavg_start": list(os.getloadavg())},
@@ -708,7 +718,7 @@ def _measure_sweep(
     base = load_scenario("nominal")
     sets = [("faults.topics.buffer.drop_p", [0.0, 0.3])]
     runs = 2 * len(seeds)
-    res: dict[str, Any] = {"runs": runs, "duration_s": duration_s}
+    res: dict[str, Any] = {"runs": runs, "duration_s": duration_s, "layout": "one process"}
     for jobs in (1, 2):
         _progress(progress, f"hil sweep, {runs} runs of {duration_s:g} s, --jobs {jobs} ...")
         t0 = time.monotonic()
@@ -740,6 +750,7 @@ TARGETS: dict[str, tuple[str, Any]] = {
     "group_all_over_inproc": ("<=", 1.25),
     "e2e_over_bare": ("<=", 1.5),
     "e2e_grouped_over_bare": ("<=", 1.25),
+    "e2e_all_over_bare": ("<=", 1.25),
     "sweep_jobs2_speedup": (">=", 1.4),
     "e2e_ms_p99": ("<=", 5.0),
     "e2e_ms_p99_mpc": ("<=", 5.0),

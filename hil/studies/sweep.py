@@ -4,9 +4,13 @@ parameter) x controllers x seeds and tabulate and plot the metrics against the l
 KEY is a dotted path into the scenario mapping, e.g. ``faults.topics.buffer.drop_p`` or
 ``faults.topics.fix.latency_ms`` (missing sections are created: the fault schema is in
 ``docs/faults.md``); ``--set`` may be repeated (the grid is their product; the plot's x axis is
-the first one). Each grid point is one full `hil run` in its own process (7 processes: the
-launcher and its services; fewer with ``--group``), ``--jobs`` of them at a time, each on
-its own router and key prefix. Writes::
+the first one). Each grid point is one full `hil run` in its own process, ``--jobs`` of them
+at a time, each on its own router and key prefix. By default a run's services share one
+process (:func:`one_process_args`: ``--group`` of every service without service faults): a
+sweep is after results, which are the same bit for bit in every layout (docs/architecture.md),
+and one process per service costs a run nearly two cores of messaging on a small machine,
+which left nothing for a second job (docs/performance.md, "Sweeps"). ``separate=True``
+(``hil sweep --separate``) or explicit groups (``--group``) choose otherwise. Writes::
 
     OUT/sweep.csv      one row per run: the swept values, controller, seed, status, metrics
     OUT/summary.csv    per (values, controller): mean, sd, min, max over the seeds
@@ -30,7 +34,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +44,7 @@ import yaml
 
 from hil.harness.scenario import Scenario
 from shared.config import from_mapping, to_mapping
+from shared.names import SERVICES
 
 DEFAULT_METRICS = ("time_in_cone_frac", "t_a_s", "loc_rmse_m")
 TABLE_METRICS = (
@@ -189,12 +194,18 @@ class _Runner:
     prints one line per finished run with what is running and what is left."""
 
     def __init__(
-        self, out: Path, jobs: int, progress: bool, run_args: Sequence[str] = ()
+        self,
+        out: Path,
+        jobs: int,
+        progress: bool,
+        run_args: Sequence[str] = (),
+        layout: Callable[[Scenario], list[str]] | None = None,
     ) -> None:
         self.out = out
         self.jobs = jobs
         self.progress = progress
         self.run_args = tuple(run_args)
+        self.layout = layout  # per point: its process groups (one_process_args)
         self.procs: set[subprocess.Popen[bytes]] = set()
         self.lock = threading.Lock()
         self.stopping = False
@@ -223,7 +234,8 @@ class _Runner:
             reused = True
             status = "ok"
         else:
-            status = self._launch(point_file, run_dir, f"sweep{index}")
+            extra = self.layout(p.scenario) if self.layout is not None else []
+            status = self._launch(point_file, run_dir, f"sweep{index}", extra)
         doc: dict[str, Any] = {}
         if status == "ok":
             try:
@@ -246,12 +258,14 @@ class _Runner:
                 )
         return {"point": p, "status": status, "metrics": doc, "dir": str(run_dir)}
 
-    def _launch(self, point_file: Path, run_dir: Path, prefix: str) -> str:
+    def _launch(
+        self, point_file: Path, run_dir: Path, prefix: str, extra: Sequence[str] = ()
+    ) -> str:
         if self.stopping:
             return "not run (interrupted)"
         run_dir.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "hil", "run", str(point_file), "--out", str(run_dir)]
-        cmd += ["--prefix", prefix, *self.run_args]
+        cmd += ["--prefix", prefix, *self.run_args, *extra]
         with open(run_dir / "hil.log", "wb") as log:
             proc = subprocess.Popen(
                 [*cmd, "--quiet"],
@@ -465,6 +479,16 @@ def plot_sweep(
     plt.close(fig)
 
 
+def one_process_args(sc: Scenario) -> list[str]:
+    """The `hil run` options that put the run's services in one process: every service but
+    those with service faults (which need a process of their own); none when the scenario
+    names its own groups or fewer than two services would share."""
+    if sc.processes.groups:
+        return []
+    members = [s for s in SERVICES if s not in sc.faults.services]
+    return ["--group", ",".join(members)] if len(members) >= 2 else []
+
+
 def sweep(
     base: Scenario,
     sets: Sequence[tuple[str, list[Any]]],
@@ -477,13 +501,18 @@ def sweep(
     metrics: Sequence[str] = DEFAULT_METRICS,
     progress: bool = True,
     run_args: Sequence[str] = (),
+    separate: bool = False,
 ) -> list[dict[str, Any]]:
     """Run the grid and write the tables and the plot (see the module docstring).
-    ``run_args``: extra `hil run` options for every run (e.g. ``--group all``)."""
+    ``run_args``: extra `hil run` options for every run (e.g. ``--group all``); without a
+    ``--group`` among them each run's services share one process unless ``separate``."""
     points = build_grid(base, sets, controllers, seeds, duration_s)
     (out / "points").mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    runner = _Runner(out, jobs, progress, run_args)
+    layout: Callable[[Scenario], list[str]] | None = None
+    if not separate and "--group" not in run_args:
+        layout = one_process_args
+    runner = _Runner(out, jobs, progress, run_args, layout)
     t0 = time.monotonic()
     if progress:
         print(f"sweep: {len(points)} runs, {jobs} at a time, into {out}/", file=sys.stderr)
@@ -508,6 +537,7 @@ def sweep(
         "duration_s": duration_s if duration_s is not None else base.duration_s,
         "jobs": jobs,
         "run_args": list(run_args),
+        "layout": "separate" if separate else ("one process" if layout else "given groups"),
         "runs": len(points),
         "failed": sum(r["status"] != "ok" for r in results),
         "wall_s": wall,

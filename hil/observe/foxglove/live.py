@@ -7,6 +7,11 @@ the run over Zenoh (as ``hil record`` does), converts each message with :class:`
 its own thread and logs it to the server (log time = start wall clock + simulated time). The same
 channels are in every ``--record`` recording; ``docs/viewing.md`` describes them and the layout.
 
+The run's messages are taken in only while some client is subscribed to some channel: with no
+view open, the session follows the services' liveliness alone, and the run's messages cost the
+launcher's process nothing (a 20 s lockstep run with ``--view`` and no client took 1.1-2.2x
+the wall time of one without, docs/performance.md).
+
 Used by ``hil run --view [PORT]`` (:func:`viewing_run`) and ``hil view --run OUT | --connect L``.
 """
 
@@ -79,6 +84,13 @@ class LiveView:
         self._subs: list[Any] = []
         self._thread: threading.Thread | None = None
         self.closing = False
+        # (client id, channel id) of every subscription; the run's data subscription exists
+        # while this is not empty (see the module docstring).
+        self._viewers: set[tuple[int, int]] = set()
+        self._data_sub: Any = None
+        self._demand = threading.Lock()
+        self.attached = 0
+        """How many times the run's data subscription was declared (a client came)."""
 
     @property
     def port(self) -> int:
@@ -95,6 +107,7 @@ class LiveView:
             host=self.host,
             port=self.requested_port,
             context=self.ctx,
+            server_listener=_Demand(self),
         )
         for ch in CHANNELS:
             self.channels[ch.topic] = _fox_channel(ch, self.ctx)
@@ -104,11 +117,8 @@ class LiveView:
         cfg = BusConfig(
             prefix=self.prefix, vehicle=self.vehicle, mode="peer", connect=tuple(connect)
         )
-        self._session = zenoh.open(zenoh_config(cfg))
+        session = zenoh.open(zenoh_config(cfg))
         put = self._q.put
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            put((str(sample.key_expr), sample.payload.to_bytes()))
 
         def on_alive(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -117,13 +127,38 @@ class LiveView:
         self._thread = threading.Thread(target=self._loop, name="live-view", daemon=True)
         self._thread.start()
         self._subs.append(
-            self._session.declare_subscriber(f"{self.prefix}/{self.vehicle}/**", on_sample)
-        )
-        self._subs.append(
-            self._session.liveliness().declare_subscriber(
+            session.liveliness().declare_subscriber(
                 alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
             )
         )
+        with self._demand:
+            self._session = session
+            self._follow_demand()
+
+    def viewer(self, client_id: int, channel_id: int, subscribed: bool) -> None:
+        """A client subscribed to a channel, or unsubscribed (the server's listener)."""
+        with self._demand:
+            if subscribed:
+                self._viewers.add((client_id, channel_id))
+            else:
+                self._viewers.discard((client_id, channel_id))
+            self._follow_demand()
+
+    def _follow_demand(self) -> None:
+        """Declare the run's data subscription while someone views, undeclare it otherwise
+        (caller holds the demand lock)."""
+        if self._viewers and self._data_sub is None and self._session is not None:
+            put = self._q.put
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                put((str(sample.key_expr), sample.payload.to_bytes()))
+
+            key = f"{self.prefix}/{self.vehicle}/**"
+            self._data_sub = self._session.declare_subscriber(key, on_sample)
+            self.attached += 1
+        elif not self._viewers and self._data_sub is not None:
+            self._data_sub.undeclare()
+            self._data_sub = None
 
     def _loop(self) -> None:
         while True:
@@ -150,6 +185,9 @@ class LiveView:
 
     def close(self) -> None:
         """Stop receiving, publish what is queued, stop the server."""
+        with self._demand:
+            self._viewers.clear()
+            self._follow_demand()
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
@@ -163,6 +201,20 @@ class LiveView:
         if self.server is not None:
             self.server.stop()
             self.server = None
+
+
+class _Demand(foxglove.ServerListener):
+    """Tells the view when clients subscribe to channels and unsubscribe (a client that goes
+    away is unsubscribed by the server)."""
+
+    def __init__(self, live: LiveView) -> None:
+        self.live = live
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.live.viewer(int(client.id), int(channel.id), True)
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        self.live.viewer(int(client.id), int(channel.id), False)
 
 
 def _fox_channel(ch: ViewChannel, ctx: foxglove.Context) -> Any:
