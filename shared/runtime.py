@@ -75,6 +75,9 @@ _TICK_TAG = "\x00tick"
 _DONE_TAG = "\x00done:"
 
 
+STEP_CPU_SAMPLE = 8
+"""A service's ``step_cpu_s`` is measured on one step in this many (see :class:`Runner`)."""
+
 TRACE_ENV = "HIL_TRACE"
 TRACE_LEN = 4096
 
@@ -439,6 +442,8 @@ class Runner:
         # CPU seconds of this thread inside the service's own step (its cores and its
         # publishing), beside the process's cpu_s: the rest is the runtime's intake
         # (decode, checks, barrier) and the process's other threads (hil bench's breakdown).
+        # Measured on every STEP_CPU_SAMPLE-th step and scaled: time.thread_time is a system
+        # call costing ~9 us on these VMs, a tenth of a small service's step.
         self._step_cpu_s = 0.0
         self._steps = 0
         self._expect: dict[str, type[Message]] = {n: TOPICS[n].message for n in service_cls.INPUTS}
@@ -604,7 +609,8 @@ class Runner:
 
     def _step(self, t_s: float, k: int) -> None:
         self.bus.now_s = self._last_step_s = t_s  # the fault layer's send time
-        c0 = time.thread_time()
+        sampled = self._steps % STEP_CPU_SAMPLE == 0
+        c0 = time.thread_time() if sampled else 0.0
         try:
             self.service.step(t_s, k)
         except Exception:
@@ -612,7 +618,8 @@ class Runner:
             self.bus.counters.extra["step_errors"] = (
                 self.bus.counters.extra.get("step_errors", 0) + 1
             )
-        self._step_cpu_s += time.thread_time() - c0
+        if sampled:
+            self._step_cpu_s += (time.thread_time() - c0) * STEP_CPU_SAMPLE
         self._steps += 1
 
     def _lockstep_advance(self) -> None:

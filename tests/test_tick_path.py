@@ -183,8 +183,8 @@ def test_proc_samples_of_this_process_and_its_children() -> None:
     assert later is not None and later.cpu_s >= me.cpu_s and later.switches >= me.switches
     assert sample(2**22 + 12345) is None  # beyond pid_max: gone
     assert os.getpid() in sample_family(os.getpid())
-    rows = per_tick({"a": ProcSample(1.0, 10, 3)}, {"a": ProcSample(1.5, 60, 4)}, 100)
-    assert rows == {"a": {"cpu_ms": 5.0, "wakeups": 0.5, "threads": 4}}
+    rows = per_tick({"a": ProcSample(1.0, 10, 3, 7)}, {"a": ProcSample(1.5, 60, 4, 107)}, 100)
+    assert rows == {"a": {"cpu_ms": 5.0, "wakeups": 0.5, "preempted": 1.0, "threads": 4}}
     assert per_tick({"a": ProcSample(1.0, 10, 3)}, {}, 100) == {}
 
 

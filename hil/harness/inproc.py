@@ -36,7 +36,7 @@ from services.ship.service import ShipService
 from services.ship_modem.service import ShipModemService
 from shared import runtime as rt
 from shared.protocol import TOPICS, Message
-from shared.runtime import RuntimeConfig, Service
+from shared.runtime import STEP_CPU_SAMPLE, RuntimeConfig, Service
 
 LOCKSTEP_ORDER: tuple[type[Service[Any]], ...] = (
     ShipService,
@@ -103,7 +103,7 @@ class InprocRecord:
     step_s: dict[str, float]
     """Wall seconds spent in each service's step (and the on_message calls it triggered)."""
     cpu_s: dict[str, float]
-    """CPU seconds (this thread) of the same."""
+    """CPU seconds (this thread) of the same, measured on one tick in ``STEP_CPU_SAMPLE``."""
 
 
 def run_inproc(sc: Scenario, record: Sequence[str] = RECORDED) -> InprocRecord:
@@ -132,11 +132,15 @@ def run_inproc(sc: Scenario, record: Sequence[str] = RECORDED) -> InprocRecord:
     t0 = clock()
     for k in range(n_ticks + 1):
         t_s = k * sc.dt_s
+        # CPU on one tick in STEP_CPU_SAMPLE, scaled: thread_time is a ~9 us system call on
+        # these VMs, and 14 of them a tick would add a tenth to this floor.
+        sampled = k % STEP_CPU_SAMPLE == 0
         for svc in services:
-            a, c = clock(), cpu()
+            a, c = clock(), cpu() if sampled else 0.0
             svc.step(t_s, k)
             step_s[svc.NAME] += clock() - a
-            cpu_s[svc.NAME] += cpu() - c
+            if sampled:
+                cpu_s[svc.NAME] += (cpu() - c) * STEP_CPU_SAMPLE
     wall = clock() - t0
     statuses = {svc.NAME: {"name": svc.NAME, "tick": n_ticks, **svc.status()} for svc in services}
     for name, st in statuses.items():

@@ -195,9 +195,10 @@ def tick_breakdown(
 ) -> dict[str, Any]:
     """Where one lockstep tick goes: wall time beside the in-process floor; per process its
     CPU (all threads, ``/proc``), the part in the services' own steps (their ``step_cpu_s``)
-    and its wake-ups; the launcher's CPU, wake-ups and messages in and out; and the totals
-    split into services' steps, runtime + transport (a service process's CPU outside its
-    steps) and harness (the launcher, router included). Per tick throughout, ms of CPU."""
+    and its wake-ups (voluntary context switches) and preemptions (involuntary ones, the
+    load's); the launcher's CPU, wake-ups and messages in and out; and the totals split into
+    services' steps, runtime + transport (a service process's CPU outside its steps) and
+    harness (the launcher, router included). Per tick throughout, ms of CPU."""
     ticks = max(rec.ticks, 1)
     by_pid: dict[int, list[str]] = {}
     for name in SERVICES:
@@ -246,6 +247,7 @@ def tick_breakdown(
             "per_core": round(total / max(os.cpu_count() or 1, 1), 3),
         },
         "wakeups": round(sum(r["wakeups"] for r in rows.values()), 1),
+        "preempted": round(sum(r.get("preempted", 0.0) for r in rows.values()), 1),
     }
 
 

@@ -2,9 +2,9 @@
 
 ``hil bench`` reads them for the launcher and every service process at the start and the end
 of a lockstep run, to cut a tick into harness, services and transport (docs/performance.md,
-"Where a lockstep tick goes"). Context switches (voluntary and not, summed over a process's
-threads) count its wake-ups: unlike CPU seconds, they hardly move with the machine's load, so
-they tell a change in the code from a busy day.
+"Where a lockstep tick goes"). Voluntary context switches (summed over a process's threads)
+count its wake-ups: unlike CPU seconds they hardly move with the machine's load, so they tell
+a change in the code from a busy day; involuntary ones (``preempted``) are the load's.
 """
 
 from __future__ import annotations
@@ -24,8 +24,11 @@ class ProcSample:
     cpu_s: float
     """User + system CPU seconds of all its threads so far."""
     switches: int
-    """Context switches of all its threads so far (voluntary + involuntary)."""
+    """Voluntary context switches of all its threads so far: each one a wait for something
+    (a message, a lock, a timer), so a count of wake-ups that the machine's load hardly moves."""
     threads: int
+    preempted: int = 0
+    """Involuntary context switches (the scheduler took the CPU away): these follow the load."""
 
 
 def sample(pid: int) -> ProcSample | None:
@@ -35,7 +38,7 @@ def sample(pid: int) -> ProcSample | None:
         # Fields after the parenthesised command name: utime and stime are the 12th and 13th.
         stat = (base / "stat").read_text().rsplit(")", 1)[1].split()
         cpu_s = (int(stat[11]) + int(stat[12])) / _CLK_TCK
-        switches, threads = 0, 0
+        switches, preempted, threads = 0, 0, 0
         for task in (base / "task").iterdir():
             try:
                 text = (task / "status").read_text()
@@ -43,11 +46,13 @@ def sample(pid: int) -> ProcSample | None:
                 continue
             threads += 1
             for line in text.splitlines():
-                if "ctxt_switches:" in line:
+                if line.startswith("voluntary_ctxt_switches:"):
                     switches += int(line.split(":", 1)[1])
+                elif line.startswith("nonvoluntary_ctxt_switches:"):
+                    preempted += int(line.split(":", 1)[1])
     except (OSError, ValueError, IndexError):
         return None
-    return ProcSample(cpu_s=cpu_s, switches=switches, threads=threads)
+    return ProcSample(cpu_s=cpu_s, switches=switches, threads=threads, preempted=preempted)
 
 
 def children(pid: int) -> list[int]:
@@ -107,6 +112,7 @@ def per_tick(
         out[name] = {
             "cpu_ms": round((b.cpu_s - a.cpu_s) / ticks * 1e3, 3),
             "wakeups": round((b.switches - a.switches) / ticks, 2),
+            "preempted": round((b.preempted - a.preempted) / ticks, 2),
             "threads": b.threads,
         }
     return out
