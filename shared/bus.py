@@ -323,12 +323,19 @@ class TopicPublisher:
 
     def put_raw(self, payload: bytes) -> None:
         """Send bytes as they are (used by the fault layer and by tests), with the bus's MAC
-        attachment when it has a key."""
+        attachment when it has a key, and count them."""
+        self.send_signed(payload)
+        self._count_put()
+
+    def send_signed(self, payload: bytes) -> None:
+        """The Zenoh put itself, with the bus's MAC attachment when it has a key."""
         att = self._bus.attachment(self.key, payload)
         if att is None:
             self._pub.put(payload)
         else:
             self._pub.put(payload, attachment=att)
+
+    def _count_put(self) -> None:
         self.put_count += 1
         self._bus.counters.published[self.topic.name] += 1
 

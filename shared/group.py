@@ -22,8 +22,9 @@ containers with intra-process communication, dora's operators sharing one runtim
   arrival in a process of its own: in lockstep the Done put-count rule then gives the same
   inputs to every step, and the series is bit-identical to the all-separate layout;
 * the Zenoh puts made under that lock are held and sent back to back when it is released
-  (:meth:`LocalLinks.put`), in publishing order: the dozen puts of a lockstep tick leave in
-  one or two batches instead of waking Zenoh's threads (and the receiver's) a dozen times.
+  (:meth:`LocalLinks.put`), the dones first and each key's messages in publishing order: the
+  dozen puts of a lockstep tick leave in a burst instead of waking Zenoh's threads (and the
+  receiver's) a dozen times.
 
 ``services/group.py`` is the entry point (``python -m services.group NAME=CONFIG ...``); the
 launcher starts it for each group of ``hil run --group`` or the scenario's ``processes``.
@@ -86,7 +87,7 @@ class LocalLinks:
         # the dones, then the data.
         self._outbox: list[tuple[Callable[[bytes], None], bytes]] = []
         self._outbox_first: list[tuple[Callable[[bytes], None], bytes]] = []
-        self.held = False
+        self.holder: int | None = None  # the thread holding the group's lock (GroupLock)
         self.sent = 0
         self.flushes = 0
 
@@ -107,7 +108,8 @@ class LocalLinks:
             handler(tag, payload)  # Runner._deliver: catches its own exceptions
 
     def put(self, send: Callable[[bytes], None], payload: bytes, done: bool = False) -> None:
-        """A Zenoh put of a member: held while the group's lock is, else sent at once.
+        """A Zenoh put of a member: held when made by the thread holding the group's lock,
+        else sent at once.
 
         Why: every put wakes Zenoh's tx thread and, on the far side, the receiving thread
         (~100 us of CPU each on these VMs, docs/performance.md), and one lockstep tick of a
@@ -117,7 +119,7 @@ class LocalLinks:
         reader waits for the counts it announces, docs/protocol.md), and the harness, whose
         clock needs only the dones, issues the next tick before it takes in the data it
         records, so that work overlaps the group's next tick instead of preceding it."""
-        if self.held:
+        if self.holder == threading.get_ident():
             (self._outbox_first if done else self._outbox).append((send, payload))
         else:
             send(payload)
@@ -151,7 +153,7 @@ class GroupLock:
     def __enter__(self) -> GroupLock:
         self._lock.acquire()
         self._depth += 1
-        self._links.held = True
+        self._links.holder = threading.get_ident()
         return self
 
     def __exit__(
@@ -167,7 +169,7 @@ class GroupLock:
         finally:
             self._depth -= 1
             if self._depth == 0:
-                self._links.held = False
+                self._links.holder = None
             self._lock.release()
 
 
@@ -178,19 +180,11 @@ class _GroupPublisher(TopicPublisher):
         super().__init__(bus, topic)
         self._links = bus.links
 
-    def _zenoh_put(self, payload: bytes) -> None:
-        att = self._bus.attachment(self.key, payload)
-        if att is None:
-            self._pub.put(payload)
-        else:
-            self._pub.put(payload, attachment=att)
-
     def put_raw(self, payload: bytes) -> None:
         # Counted now (the member's done, put after it, counts it); sent with the group's
         # other puts once the lock is released (LocalLinks.put).
-        self._links.put(self._zenoh_put, payload)
-        self.put_count += 1
-        self._bus.counters.published[self.topic.name] += 1
+        self._links.put(self.send_signed, payload)
+        self._count_put()
         self._links.send(self.key, payload)
 
 

@@ -70,6 +70,20 @@ def test_a_group_holds_its_zenoh_puts_until_the_lock_is_released_dones_first() -
     assert wire[-1] == "data:4" and links.sent == 6
 
 
+def test_a_put_from_a_thread_without_the_lock_is_sent_at_once() -> None:
+    links = LocalLinks([])
+    lock = GroupLock(links)
+    wire: list[bytes] = []
+    with lock:
+        other = threading.Thread(target=links.put, args=(wire.append, b"other"))
+        other.start()
+        other.join()
+        assert wire == [b"other"]  # not held behind a lock its thread does not hold
+        links.put(wire.append, b"mine")
+        assert wire == [b"other"]
+    assert wire == [b"other", b"mine"]
+
+
 def test_a_failed_put_in_a_flush_does_not_lose_the_others() -> None:
     import zenoh
 
