@@ -38,8 +38,9 @@ SLOW_REPORT_S = 2.0
 TICK_RESEND_S = 1.0
 """Lockstep: a tick still waited for after this long is published once more. A service takes
 a repeat of the tick it waits for as nothing new (``shared/runtime.py``), so the repeat costs
-nothing, and it recovers a tick that a service missed (seen once in hundreds of runs on a
-loaded machine: a run stalled at tick 0 with every service alive)."""
+nothing, and it recovers a tick lost on the way. (Once in this round's runs on a loaded
+machine, a run stalled at tick 0 with every service alive; the cause was not found, and a
+lost tick is the one this can mend: a lost done still stops the run, naming the service.)"""
 
 
 class TickSupervisor(Protocol):
