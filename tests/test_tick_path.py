@@ -248,7 +248,10 @@ def test_services_run_single_threaded_math_unless_the_user_says_otherwise(
 def test_zenoh_settings_are_checked_and_name_the_variable() -> None:
     import zenoh
 
+    from hil.studies import bench_settings
     from shared.bus import ZENOH_SETTINGS_ENV, zenoh_settings
+
+    assert bench_settings.ZENOH_SETTINGS_ENV == ZENOH_SETTINGS_ENV  # its light-import copy
 
     assert zenoh_settings("") == ({}, {})
     config, pub = zenoh_settings(

@@ -26,18 +26,16 @@ import threading
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
-
-import zenoh
+from typing import TYPE_CHECKING, Any
 
 from hil.harness.options import RunError
-from shared.bus import (
-    ZENOH_SETTINGS_ENV,
-    BusConfig,
-    session_locators,
-    use_zenoh_runtime,
-    zenoh_config,
-)
+
+if TYPE_CHECKING:
+    import zenoh
+
+# Zenoh and the bus are imported where they are used: `hil bench --help` lists SETTINGS, and
+# help imports nothing heavy (tests/test_cli.py).
+ZENOH_SETTINGS_ENV = "HIL_ZENOH_SETTINGS"  # shared.bus.ZENOH_SETTINGS_ENV (checked by a test)
 
 SETTINGS: dict[str, tuple[dict[str, Any], dict[str, str]]] = {
     "default": ({}, {}),
@@ -86,6 +84,10 @@ def applied(name: str) -> Iterator[None]:
 def large_delivered(count: int = LARGE_COUNT, size: int = LARGE_BYTES) -> int:
     """Put ``count`` messages of ``size`` bytes back to back from one peer session to another
     on loopback (the current settings); how many arrived within 5 s."""
+    import zenoh
+
+    from shared.bus import BusConfig, session_locators, use_zenoh_runtime, zenoh_config
+
     use_zenoh_runtime()
     got = [0]
     done = threading.Event()
