@@ -10,8 +10,10 @@ import base64
 import json
 import re
 import struct
+import threading
 import time
 from collections import Counter
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -70,11 +72,25 @@ async def _client(url: str, timeout_s: float, until_all: bool = False) -> dict[s
     return {"info": info, "channels": chans, "got": got, "decoded": decoded}
 
 
+def _client_thread(url: str, timeout_s: float) -> Future[dict[str, Any]]:
+    """:func:`_client` on a thread of its own (its own event loop), started now."""
+    fut: Future[dict[str, Any]] = Future()
+
+    def go() -> None:
+        try:
+            fut.set_result(asyncio.run(_client(url, timeout_s)))
+        except BaseException as exc:  # handed to the test by fut.result()
+            fut.set_exception(exc)
+
+    threading.Thread(target=go, daemon=True).start()
+    return fut
+
+
 @pytest.mark.multiproc
 def test_run_view_serves_every_channel(tmp_path: Path, no_orphans: None) -> None:
     out = tmp_path / "run"
     proc = start_hil(
-        "run", "nominal", "--clock", "realtime", "--duration", "6", "--view", "0",
+        "run", "nominal", "--clock", "realtime", "--duration", "15", "--view", "0",
         "--out", str(out), "--quiet", log=tmp_path / "hil.log",
     )  # fmt: skip
     try:
@@ -86,6 +102,9 @@ def test_run_view_serves_every_channel(tmp_path: Path, no_orphans: None) -> None
             time.sleep(0.05)
         url = json.loads(path.read_text())["url"]
         assert url.startswith("ws://127.0.0.1:")
+        # The run's own server, joined at once (it serves from before the clock starts); the
+        # run lasts 15 s so that `hil view`, started next, is up before it ends on a busy machine.
+        own = _client_thread(url, 90.0)
         # `hil view` joins the same run from outside, on a port of its own.
         wait_run_json(out, proc)
         view_log = tmp_path / "view.log"
@@ -94,15 +113,8 @@ def test_run_view_serves_every_channel(tmp_path: Path, no_orphans: None) -> None
             wait_text(view_log, "ws://", 60.0, viewer)
             m = re.search(r"ws://127\.0\.0\.1:\d+", view_log.read_text())
             assert m is not None, view_log.read_text()
-
-            async def both() -> list[dict[str, Any]]:
-                return list(
-                    await asyncio.gather(
-                        _client(url, timeout_s=90.0), _client(m.group(0), 90.0, until_all=True)
-                    )
-                )
-
-            res, res_view = asyncio.run(both())
+            res_view = asyncio.run(_client(m.group(0), 90.0, until_all=True))
+            res = own.result(timeout=120.0)
         finally:
             stop(viewer)
         assert viewer.returncode == 0, view_log.read_text()  # SIGTERM: a clean stop

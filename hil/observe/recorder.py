@@ -250,11 +250,22 @@ class Recorder:
                         return False
             return True
 
-    def settle(self, timeout_s: float = 3.0) -> bool:
-        """Wait until :meth:`complete` (or the timeout); returns whether it completed."""
-        deadline = time.monotonic() + timeout_s
+    def settle(self, timeout_s: float = 3.0, grace_s: float = 0.5) -> bool:
+        """Wait until :meth:`complete` (or the timeout); returns whether it completed.
+
+        Without any done (a realtime run) nothing says which message is the last, and the
+        services publish until they are stopped, so the 0.3 s of silence :meth:`complete`
+        waits for never comes: there, what is in flight gets ``grace_s``, and the recording
+        ends once the writer has caught up (every realtime recorded run waited the whole
+        ``timeout_s`` before). A lockstep run's dones are all written by then."""
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
         while time.monotonic() < deadline:
             if self.complete():
+                return True
+            with self._lock:
+                dones = bool(self._dones)
+            if not dones and self._q.empty() and time.monotonic() - t0 >= grace_s:
                 return True
             time.sleep(0.02)
         return self.complete()
