@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
 import sys
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from hil.harness.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from hil.harness.run_record import RunRecord
 
 
 def _descendants() -> set[int]:
@@ -115,6 +120,36 @@ def nominal_cli_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[
     run.stop()
 
 
+@dataclass(frozen=True)
+class CleanRun:
+    """:func:`clean_nominal_2s`: the run's folder (metrics.json, series.csv as ``hil run``
+    writes them), its record, its metrics document and its series.csv."""
+
+    out: Path
+    rec: RunRecord
+    doc: dict[str, Any]
+    series_csv: bytes
+
+
+@pytest.fixture(scope="session")
+def clean_nominal_2s(tmp_path_factory: pytest.TempPathFactory) -> CleanRun:
+    """The reference of the tests that attack a run from outside (test_untrusted.py,
+    test_forged_lockstep.py, test_control_auth.py): ``nominal``, 2 s, plain lockstep, with
+    nobody else on the bus, run once for all of them (they only read it); results written
+    into its folder with :func:`hil.results.document.write_results`, as ``hil run`` does."""
+    from hil.harness.launcher import run_scenario
+    from hil.harness.options import RunOptions
+    from hil.results.document import write_results
+
+    out = tmp_path_factory.mktemp("clean_nominal_2s")
+    sc = scenario("nominal", duration_s=2.0)
+    rec = run_scenario(sc, RunOptions(out_dir=out, progress=False))
+    write_results(sc, rec, out)
+    doc = json.loads((out / "metrics.json").read_text())
+    assert isinstance(doc, dict)
+    return CleanRun(out, rec, doc, (out / "series.csv").read_bytes())
+
+
 class FakeBus:
     """Stands in for :class:`shared.bus.Bus` in a Runner built without Zenoh: records the keys
     subscribed to (``instances[-1].subscribed``) and publishes nowhere."""
@@ -158,3 +193,32 @@ class FakeBus:
 
     def close(self) -> None:
         pass
+
+
+# -- pytest-xdist, opt-in: `pytest -n 2 --dist loadscope --no-loadscope-reorder` ---------------
+SHARED_SCOPES = {
+    # nominal_cli_run (session): the 100 s `hil run nominal` both judge, started once.
+    "tests/test_behaviour_digests.py": "nominal_cli_run",
+    "tests/test_run_multiproc.py": "nominal_cli_run",
+    # clean_nominal_2s (session): the clean reference run of the attacks.
+    "tests/test_control_auth.py": "clean_nominal_2s",
+    "tests/test_forged_lockstep.py": "clean_nominal_2s",
+    "tests/test_untrusted.py": "clean_nominal_2s",
+}
+"""Test files whose session-scoped fixture would otherwise be made on each worker."""
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config: pytest.Config, log: Any) -> Any:
+    """With ``--dist loadscope``: one test file to one worker (its module-scoped fixtures are
+    made once), and the files of :data:`SHARED_SCOPES` together (their session fixture too)."""
+    if config.getvalue("dist") != "loadscope":
+        return None
+    from xdist.scheduler import LoadScopeScheduling
+
+    class SharedScopes(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            path = nodeid.split("::", 1)[0]
+            return SHARED_SCOPES.get(path, path)
+
+    return SharedScopes(config, log)

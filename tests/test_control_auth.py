@@ -26,7 +26,7 @@ from hil.harness.options import RunOptions
 from hil.results.document import write_results
 from shared.bus import BusConfig, query_json, zenoh_config
 from shared.protocol import control_key
-from tests.conftest import scenario
+from tests.conftest import CleanRun, scenario
 
 pytestmark = pytest.mark.multiproc
 
@@ -46,10 +46,9 @@ def _run(out: Path, on_ready: Any = None) -> dict[str, Any]:
 
 
 def test_an_outsiders_control_query_is_refused_and_counted_and_tools_are_answered(
-    tmp_path: Path, no_orphans: None
+    tmp_path: Path, clean_nominal_2s: CleanRun, no_orphans: None
 ) -> None:
-    clean = tmp_path / "clean"
-    _run(clean)
+    clean = clean_nominal_2s.out  # `_run(clean)`, run once for the session (conftest.py)
     out = tmp_path / "attacked"
     outsider: list[dict[str, Any]] = []
     tool: list[subprocess.CompletedProcess[str]] = []

@@ -29,7 +29,7 @@ from hil.trust.guard import count_lies
 from shared.bus import BusConfig, zenoh_config
 from shared.protocol import TOPICS, ClockTick, Done, decode, done_key
 from shared.security import RunAuth, SecurityConfig, sender_key
-from tests.conftest import scenario
+from tests.conftest import CleanRun, scenario
 
 REPO = Path(__file__).resolve().parent.parent
 PREFIX, VEHICLE = "hil", "auv1"
@@ -125,11 +125,10 @@ def _run(out: Path, forger: Forger | None) -> dict[str, Any]:
     return doc
 
 
-@pytest.fixture(scope="module")
-def clean(tmp_path_factory: pytest.TempPathFactory) -> tuple[bytes, dict[str, Any]]:
-    out = tmp_path_factory.mktemp("clean")
-    doc = _run(out, None)
-    return (out / "series.csv").read_bytes(), doc
+@pytest.fixture
+def clean(clean_nominal_2s: CleanRun) -> tuple[bytes, dict[str, Any]]:
+    """``_run(out, None)``, run once for the session (conftest.py, ``clean_nominal_2s``)."""
+    return clean_nominal_2s.series_csv, clean_nominal_2s.doc
 
 
 @pytest.mark.multiproc

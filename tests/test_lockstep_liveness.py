@@ -60,7 +60,9 @@ def _pause(name: str, after_s: float, for_s: float, log: list[str]) -> threading
 def test_sigstop_for_3_s_is_waited_for_and_gives_the_same_series(
     out_dir: Path, no_orphans: None, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    sc = apply_cli(load_scenario("nominal"), "pd", "lockstep", 4, 30.0)
+    # 10 s: the pause (0.3 s of wall time after the clock starts, a second or two of
+    # simulated time at most) falls well inside the run, and the clock is held meanwhile.
+    sc = apply_cli(load_scenario("nominal"), "pd", "lockstep", 4, 10.0)
     events: list[str] = []
     pauser = _pause("localizer", 0.3, 3.0, events)
     opts = RunOptions(out_dir=out_dir, progress=True, on_ready=lambda _loc: pauser.start())

@@ -35,7 +35,7 @@ from shared.protocol import (
     decode,
     done_key,
 )
-from tests.conftest import scenario
+from tests.conftest import CleanRun, scenario
 
 pytestmark = pytest.mark.multiproc
 
@@ -109,10 +109,11 @@ def same_series(a: RunRecord, b: RunRecord, tmp: Path) -> None:
     assert (tmp / "a.csv").read_bytes() == (tmp / "b.csv").read_bytes()
 
 
-@pytest.fixture(scope="module")
-def clean(tmp_path_factory: pytest.TempPathFactory) -> RunRecord:
-    """The reference: the same short lockstep run with nobody else on the bus."""
-    return run(tmp_path_factory.mktemp("clean"), scenario("nominal", duration_s=2.0))
+@pytest.fixture
+def clean(clean_nominal_2s: CleanRun) -> RunRecord:
+    """The reference: the same short lockstep run with nobody else on the bus (run once for
+    the session: conftest.py, ``clean_nominal_2s``)."""
+    return clean_nominal_2s.rec
 
 
 def test_forged_ticks_and_dones_neither_stall_nor_change_lockstep(
