@@ -41,8 +41,9 @@ the numbers reached):
 * ``tick_breakdown``: per lockstep layout (``separate``, ``grouped``, ``all``), where one tick
   goes (:func:`tick_breakdown`): wall ms beside the in-process floor; per process (the
   launcher's too) CPU ms from ``/proc`` (all threads), the part inside the services' own steps
-  (their ``step_cpu_s``), wake-ups (context switches) and threads; the launcher's messages in
-  and out; the totals cut into services' steps, runtime + transport and harness;
+  (their ``step_cpu_s``), wake-ups (voluntary context switches), preemptions and threads;
+  the launcher's messages in and out; the totals cut into services' steps, runtime +
+  transport and harness;
 * ``sweep_sim_s_per_wall_s_jobs1`` / ``_jobs2``: `hil sweep` throughput, simulated seconds per
   wall second of the whole sweep (start-up, shut-down and plots included), 4 runs of 30 s in
   the sweep's default layout (each run's services in one process), and
