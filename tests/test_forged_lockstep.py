@@ -18,7 +18,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import zenoh
 
@@ -30,23 +29,13 @@ from shared.bus import BusConfig, zenoh_config
 from shared.protocol import TOPICS, ClockTick, Done, decode, done_key
 from shared.security import RunAuth, SecurityConfig, sender_key
 from tests.conftest import CleanRun, scenario
+from tests.test_untrusted import done as _done
 
 REPO = Path(__file__).resolve().parent.parent
 PREFIX, VEHICLE = "hil", "auv1"
 DT = 0.05
 FORGE_AT = (8, 16, 24)
 """The ticks after which the forger strikes (three forgeries per run)."""
-
-
-def _done(tick: int, ids: list[int], counts: list[int]) -> bytes:
-    return Done(
-        seq=tick,
-        t_s=tick * DT,
-        tick=tick,
-        n_topics=len(ids),
-        topic_ids=np.array(ids, np.uint32),
-        put_counts=np.array(counts, np.uint32),
-    ).encode()
 
 
 @dataclass
