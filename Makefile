@@ -11,10 +11,16 @@ $(BIN)/hil: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $@
 
+# The ROS 2 wheels (rclpy, Fast DDS, the message packages; no ROS install) for the bridge's
+# interop tests; `make run` does without them.
+$(VENV)/.ros2: $(BIN)/hil
+	$(BIN)/pip install --quiet -e '.[dev,ros2]'
+	touch $@
+
 run: $(BIN)/hil  ## the default emulation: nominal scenario, PD, lockstep, embedded Zenoh router
 	$(BIN)/hil run nominal --out runs/nominal
 
-test: $(BIN)/hil  ## the import contracts (docs/architecture.md), then every test
+test: $(BIN)/hil $(VENV)/.ros2  ## the import contracts (docs/architecture.md), then every test
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 

@@ -91,6 +91,7 @@ _Static_assert(sizeof(float) == 4, "the wire carries 4-byte IEEE-754 floats");
 #define HIL_CONTROL_MODE_MPC 1
 #define HIL_CONTROL_MODE_SAFE 2
 #define HIL_CONTROL_MODE_MPC_FALLBACK 3
+#define HIL_CONTROL_MODE_EXTERNAL 4
 
 /* ---- Type ids (header byte 3) ---- */
 

@@ -451,6 +451,7 @@ class ControlMode(enum.IntEnum):
     MPC = 1
     SAFE = 2
     MPC_FALLBACK = 3
+    EXTERNAL = 4  # a law outside the project: a ROS 2 node's wrench through the bridge
 
 
 @dataclass(frozen=True)

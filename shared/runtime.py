@@ -166,6 +166,9 @@ class Service(Generic[C]):
         """Realtime, timer-driven: offset of this service's timer from the period grid."""
         return 0.0
 
+    def close(self) -> None:
+        """Release what the service holds outside the bus (called once, when it stops)."""
+
     @classmethod
     def takes_tick_from_dones(cls, clock: str) -> bool:
         """True when, under ``clock``, this service does not subscribe to ``clock/tick`` but
@@ -178,6 +181,13 @@ class Outputs:
 
     def __init__(self, bus: Bus, names: Sequence[str]) -> None:
         self._pubs: dict[str, TopicPublisher] = {n: bus.publisher(TOPICS[n]) for n in names}
+        self._counters = bus.counters
+        self.vehicle = bus.cfg.vehicle
+
+    def count_deadline_miss(self) -> None:
+        """Count a step that could not produce its output in time (status
+        ``deadline_misses``), e.g. a bridged device that did not answer."""
+        self._counters.deadline_misses += 1
 
     def put_counts(self) -> tuple[list[int], list[int]]:
         """Topic ids and cumulative wire counts of every output (for :class:`Done`)."""
@@ -719,7 +729,10 @@ class Runner:
             self.stop.wait(0.2)
 
     def close(self) -> None:
-        self.bus.close()
+        try:
+            self.service.close()
+        finally:
+            self.bus.close()
 
 
 def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:

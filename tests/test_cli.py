@@ -12,7 +12,9 @@ import pytest
 from hil.cli import build_parser, main
 from hil.commands import COMMANDS
 
-HEAVY = ("numpy", "zenoh", "scipy", "matplotlib", "osqp", "cryptography", "yaml")
+HEAVY = (
+    "numpy", "zenoh", "scipy", "matplotlib", "osqp", "cryptography", "yaml", "rclpy", "rosbags",
+)
 
 
 def _modules_after(code: str) -> set[str]:

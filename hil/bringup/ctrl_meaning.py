@@ -41,7 +41,9 @@ from shared.protocol import ControlMode, Fix, NavSensors, ShipTelemetry, ThrustC
 CONTROLLER_FIELDS = {"tau_surge_n": 1.0, "tau_sway_n": 1.0, "tau_yaw_nm": 1.0}
 """Fields of a command compared with the twin's, and how far they may differ (N, N, N m)."""
 
-_LAWS = (ControlMode.PD, ControlMode.MPC, ControlMode.MPC_FALLBACK)
+# Commands a law computed from a fix (not the watchdog's brake); EXTERNAL is a ROS 2 node's,
+# through the bridge (docs/ros2.md), judged against the scenario's law like a device's.
+_LAWS = (ControlMode.PD, ControlMode.MPC, ControlMode.MPC_FALLBACK, ControlMode.EXTERNAL)
 
 
 @dataclass(frozen=True)

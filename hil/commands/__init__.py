@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "record": "record every message of a running emulation to an MCAP file",
     "replay": "re-run a recording with one service played from the file, and compare",
     "report": "metrics.json, series.csv and figure.png of a recording (as `hil run` writes)",
+    "export": "a recording as a rosbag2 folder of standard ROS 2 messages (ros2 bag play)",
     "bench": "measure speed and latency of the distributed emulation on this machine",
     "keys": "make certificates and the access-control policy for --secure runs",
     "scenarios": "list the built-in scenarios with their descriptions",

@@ -69,6 +69,14 @@ def _add_device_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait", type=float, metavar="S", help="with --external: give up after S s (default: wait)"
     )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="bridge the run to ROS 2 (needs the ros2 extra; docs/ros2.md): publish its "
+        "streams with standard types under /VEHICLE and /clock in lockstep; with --external "
+        "controller, a ROS 2 node's wrench on /VEHICLE/cmd/wrench is the run's controller "
+        "(lockstep stays the default then: the bridge answers the ticks for the node)",
+    )
     p.add_argument("--record", type=nonempty_path, metavar="FILE.mcap", help="record every message")
     p.add_argument(
         "--shadow",
@@ -247,6 +255,7 @@ class _Plan(NamedTuple):
 
     sc: Scenario
     external: tuple[str, ...]
+    ros2_front: tuple[str, ...]
     groups: tuple[tuple[str, ...], ...] | None
     out: Path
     secure: bool
@@ -260,6 +269,12 @@ def _plan(args: argparse.Namespace) -> _Plan:
     from hil.harness.run_dir import default_out
 
     external = _external(args)
+    ros2_front: tuple[str, ...] = ()
+    if args.ros2:
+        from hil.harness.options import ROS2_FRONTS
+
+        ros2_front = tuple(n for n in external if n in ROS2_FRONTS)
+        external = tuple(n for n in external if n not in ROS2_FRONTS)
     why = "--clock"
     if external and args.clock is None:
         args.clock = "realtime"  # an outside device keeps its own time (docs/bringup.md)
@@ -272,7 +287,7 @@ def _plan(args: argparse.Namespace) -> _Plan:
     secure = _secure(args)
     if args.clock is None:
         why = f"scenario {sc.name!r}'s clock; --clock to choose"
-    return _Plan(sc, external, groups, out, secure, why)
+    return _Plan(sc, external, ros2_front, groups, out, secure, why)
 
 
 def _external(args: argparse.Namespace) -> tuple[str, ...]:
@@ -365,6 +380,8 @@ def _execute(args: argparse.Namespace, plan: _Plan) -> int:
             shadow=args.shadow,
             groups=plan.groups,
             prefix=args.prefix,
+            ros2=args.ros2,
+            ros2_front=plan.ros2_front,
         )
     except RunError as exc:
         print(f"hil run: {exc}", file=sys.stderr)

@@ -20,9 +20,13 @@ class DoneBoard:
     """The last accepted done of every service; :attr:`lock` guards it and the clock's state
     (done callbacks come on Zenoh's thread)."""
 
-    def __init__(self) -> None:
+    def __init__(self, observers: Mapping[str, tuple[str, ...]] | None = None) -> None:
         self.lock = threading.Lock()
-        self.dones: dict[str, Done | None] = {s: None for s in SERVICES}
+        # Lockstep participants beyond the services: observers that put nothing but whose
+        # Done the clock waits for (the ROS 2 bridge's, services/ros2), name -> SAME_TICK.
+        self.observers: dict[str, tuple[str, ...]] = dict(observers or {})
+        self.participants: tuple[str, ...] = (*SERVICES, *self.observers)
+        self.dones: dict[str, Done | None] = {s: None for s in self.participants}
 
     def tick_of(self, name: str) -> int:
         """The tick of ``name``'s last done (-1: none yet)."""
@@ -35,8 +39,16 @@ class DoneBoard:
         d = self.dones[name]
         if d is not None:
             return d.counts()
+        if name in self.observers:
+            return {}
         return {TOPICS[t].id: 0 for t in SERVICE_CLASSES[name].OUTPUTS}
 
+    def same_tick(self, name: str) -> tuple[str, ...]:
+        """Whose Done(k) ``name`` waits for before it steps tick k."""
+        if name in self.observers:
+            return self.observers[name]
+        return tuple(SERVICE_CLASSES[name].SAME_TICK)
+
     def pending(self, k: int) -> list[str]:
-        """The services without a done for tick ``k`` (caller holds :attr:`lock`)."""
-        return [s for s in SERVICES if self.tick_of(s) < k] if k >= 0 else []
+        """The participants without a done for tick ``k`` (caller holds :attr:`lock`)."""
+        return [s for s in self.participants if self.tick_of(s) < k] if k >= 0 else []

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 from hil.harness.collector import Collector
 from hil.harness.dones import DoneBoard
 from hil.harness.lockstep import LockstepClock
-from hil.harness.options import Progress, RunError, RunOptions
+from hil.harness.options import ROS2_OBSERVER, Progress, RunError, RunOptions
 from hil.harness.realtime import run_realtime
 from hil.harness.router import Router
 from hil.harness.run_dir import dump_json, log_tail
@@ -48,6 +48,16 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+def ros2_observers(opts: RunOptions, clock: str) -> dict[str, tuple[str, ...]]:
+    """The ROS 2 observer as a lockstep participant (name -> its same-tick upstreams), when
+    it runs in lockstep: the run waits for it, so ROS nodes see every tick (docs/ros2.md)."""
+    if not (opts.ros2_observer and clock == "lockstep"):
+        return {}
+    from services.ros2.config import OBSERVER_NAME, OBSERVER_SAME_TICK
+
+    return {OBSERVER_NAME: OBSERVER_SAME_TICK}
+
+
 class Launcher:
     """One run: see the module docstring. Use :meth:`run`, which always cleans up."""
 
@@ -58,7 +68,7 @@ class Launcher:
         self.guard = HarnessGuard()
         self.groups = check_groups(scenario, opts, lambda n: n in scenario.faults.services)
         self.secure: SecureSet | None = None
-        self.board = DoneBoard()
+        self.board = DoneBoard(ros2_observers(opts, scenario.clock))
         self._epoch: float | None = None  # realtime: time.monotonic() of t = 0
         self.clock = LockstepClock(
             scenario,
@@ -193,10 +203,15 @@ class Launcher:
                 if self.opts.external
                 else ""
             )
+            + "".join(
+                f"; {n} is the ROS 2 bridge: waiting for a ROS 2 node on "
+                f"/{self.opts.vehicle}/cmd/wrench (docs/ros2.md)"
+                for n in self.opts.ros2_front
+            )
         )
         router.wait_alive(
-            SERVICES,
-            self.opts.external,
+            (*SERVICES, ROS2_OBSERVER) if self.opts.ros2_observer else SERVICES,
+            (*self.opts.external, *self.opts.ros2_front),  # a ROS node comes when it comes
             self.opts.startup_timeout_s,
             self.opts.wait_external_s,
             lambda: supervision.raise_if_dead("while starting"),

@@ -22,12 +22,11 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
-from hil.harness.dones import SERVICE_CLASSES, DoneBoard
+from hil.harness.dones import DoneBoard
 from hil.harness.options import Progress, RunError
 from hil.harness.scenario import Scenario
 from hil.trust.guard import HarnessGuard
 from shared.bus import Bus, TopicPublisher
-from shared.names import SERVICES
 from shared.protocol import TOPICS, ClockTick, DecodeError, Done, decode, done_key
 
 log = logging.getLogger(__name__)
@@ -115,7 +114,7 @@ class LockstepClock:
 
     def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
         """Take in every service's dones on ``bus`` (the router's session)."""
-        for s in SERVICES:
+        for s in self.board.participants:
             bus.subscribe_direct(done_key(prefix, vehicle, s), s, self._on_done)
 
     def present_s(self) -> float:
@@ -141,7 +140,7 @@ class LockstepClock:
             if code is None:
                 board.dones[who] = d
             k = self.k_issued
-            if k < 0 or any(board.tick_of(s) < k for s in SERVICES):
+            if k < 0 or any(board.tick_of(s) < k for s in board.participants):
                 return
             if k < self._auto_last:
                 self._issue(k + 1)
@@ -258,7 +257,7 @@ class LockstepClock:
             slow = [
                 s
                 for s in pending
-                if all(self.board.tick_of(u) >= k for u in SERVICE_CLASSES[s].SAME_TICK)
+                if all(self.board.tick_of(u) >= k for u in self.board.same_tick(s))
             ] or pending
         behind = [s for s in pending if s not in slow]
         self.progress(

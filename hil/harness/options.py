@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.ros2.config import OBSERVER_NAME
 from shared.names import SERVICES
 
 
@@ -43,6 +44,31 @@ class RunOptions:
     keys_dir: Path | None = None
     # Process groups (`hil run --group`): None takes the scenario's `processes.groups`.
     groups: tuple[tuple[str, ...], ...] | None = None
+    # The ROS 2 bridge (`hil run --ros2`, docs/ros2.md): the observer publishes every stream
+    # to ROS 2; each service in ros2_front is the bridge in front of a ROS 2 node instead of
+    # the project's own (only "controller").
+    ros2: bool = False
+    ros2_front: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        bad = [n for n in self.ros2_front if n not in ROS2_FRONTS]
+        if bad:
+            raise ValueError(
+                f"the ROS 2 bridge can stand in front of {', '.join(ROS2_FRONTS)}, "
+                f"not {', '.join(bad)}"
+            )
+
+    @property
+    def ros2_observer(self) -> bool:
+        """The observer bridge runs (``--ros2`` without a ROS node in front of a service)."""
+        return self.ros2 and not self.ros2_front
+
+
+ROS2_FRONTS = ("controller",)
+"""The services a ROS 2 node may replace through the bridge (``--external NAME --ros2``)."""
+
+ROS2_OBSERVER = OBSERVER_NAME
+"""The observer bridge's service name (its liveliness token, status, Done and log)."""
 
 
 def parse_external(text: str | None) -> tuple[str, ...]:

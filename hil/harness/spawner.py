@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from hil.harness.options import RunError, RunOptions
+from hil.harness.options import ROS2_OBSERVER, RunError, RunOptions
 from hil.harness.run_dir import log_tail
 from hil.harness.scenario import Scenario, normalize_groups, service_config
 from shared.bus import BusConfig
@@ -66,10 +66,24 @@ def check_groups(
             "process groups cannot be used with --secure yet: each identity's certificate "
             "grants one service's rights (docs/security.md)"
         )
+    if opts.ros2 and opts.secure:
+        raise RunError(
+            "--ros2 cannot be used with --secure yet: the bridge would need an identity of "
+            "its own in the run's access policy (docs/ros2.md)"
+        )
+    for name in opts.ros2_front:
+        if supervised(name):
+            raise RunError(
+                f"{name} has service faults (kill/restart), but with --ros2 it is the ROS 2 "
+                "bridge, which the fault layer cannot restart as the project's service"
+            )
     for g in groups:
-        ext = [n for n in g if n in opts.external]
+        ext = [n for n in g if n in opts.external or n in opts.ros2_front]
         if ext:
-            raise RunError(f"{', '.join(ext)} cannot be both external and in a group")
+            raise RunError(
+                f"{', '.join(ext)} cannot be both external and in a group (the ROS 2 bridge in "
+                "front of a node counts as external)"
+            )
         faulted = [n for n in g if supervised(n)]
         if faulted:  # killing one member would kill the whole group's process
             raise RunError(
@@ -178,11 +192,34 @@ class Spawner:
             self._write_config(path, name, self.service_config(name), runtime)
             if name in self.opts.external or any(name in g for g in self.groups):
                 continue
+            if name in self.opts.ros2_front:
+                self._spawn_ros2(name, name, ["--front", name], cfg_dir, log_dir, epoch)
+                continue
             self.procs[name] = self._popen(
                 [f"services.{name}", "--config", str(path)], log_dir / f"{name}.log", "wb"
             )
         for group in self.groups:
             self._spawn_group(group, cfg_dir, log_dir)
+        if self.opts.ros2_observer:
+            self._spawn_ros2(ROS2_OBSERVER, ROS2_OBSERVER, [], cfg_dir, log_dir, epoch)
+
+    def _spawn_ros2(
+        self, name: str, identity: str, front: list[str], cfg_dir: Path, log_dir: Path,
+        epoch: float,
+    ) -> None:
+        """The ROS 2 bridge (services/ros2) as ``name``, with its own config file
+        (``config/ros2-NAME.json``; ``config/NAME.json`` keeps the project's service config,
+        as for an external device)."""
+        from services.ros2.config import Ros2Config
+
+        runtime = RuntimeConfig(
+            clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
+        )
+        path = cfg_dir / f"ros2-{name}.json"
+        self._write_config(path, identity, Ros2Config(), runtime)
+        self.procs[name] = self._popen(
+            ["services.ros2", *front, "--config", str(path)], log_dir / f"{name}.log", "wb"
+        )
 
     def _spawn_group(self, group: tuple[str, ...], cfg_dir: Path, log_dir: Path) -> None:
         """One process for the services of ``group`` (shared/group.py), from the config files

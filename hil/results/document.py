@@ -115,6 +115,7 @@ def metrics_document(sc: Scenario, rec: RunRecord) -> tuple[dict[str, Any], Any]
                 "published": int(st.get("published", 0)),
                 "received": int(st.get("received", 0)),
                 "rejected": int(st.get("rejected", 0)),
+                "deadline_misses": int(st.get("deadline_misses", 0)),
             }
         )
     ctrl = checked.final.get("controller", {})

@@ -57,6 +57,8 @@ def execute(
     shadow: bool = False,
     groups: tuple[tuple[str, ...], ...] | None = None,
     prefix: str | None = None,
+    ros2: bool = False,
+    ros2_front: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Run ``sc``, write metrics.json, series.csv, figure.png and scenario.json into out_dir;
     with ``record``, every message of the run to that MCAP file (hil/observe/recorder.py);
@@ -64,7 +66,8 @@ def execute(
     mutual TLS and access control, with the enrolled key folder ``keys`` or an ephemeral set
     (docs/security.md); with ``view_port``, the run live over the Foxglove WebSocket protocol
     (hil/observe/foxglove/live.py); with ``shadow``, the emulated twin of each external service
-    beside it (hil/bringup/shadow.py)."""
+    beside it (hil/bringup/shadow.py); with ``ros2``, the ROS 2 bridge, in front of each
+    service of ``ros2_front`` (docs/ros2.md)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sc = resume_offload(sc)
     dump_json(out_dir / "scenario.json", to_mapping(sc))
@@ -74,6 +77,8 @@ def execute(
         external=external,
         wait_external_s=wait_s,
         groups=groups,
+        ros2=ros2 or bool(ros2_front),
+        ros2_front=ros2_front,
     )
     if prefix:
         opts = replace(opts, prefix=prefix)
@@ -91,7 +96,10 @@ def execute(
             _shadowed(shadow, external, view_opts) as run_opts,
         ):
             rec = run_scenario(sc, run_opts)
-        doc = write_results(sc, rec, out_dir, external, extra={"secure": secure})
+        extra: dict[str, Any] = {"secure": secure}
+        if ros2 or ros2_front:  # which services a ROS 2 node stood in for (docs/ros2.md)
+            extra["ros2"] = {"observer": not ros2_front, "front": list(ros2_front)}
+        doc = write_results(sc, rec, out_dir, external, extra=extra)
     except BaseException as exc:  # cut short (signal, stall, crash): say so, then go on failing
         reason = cut_short_reason(exc)
         dump_json(out_dir / "metrics.json", incomplete_document(sc, reason, partial_of(exc)))
