@@ -4,7 +4,9 @@ The series.csv of ``hil run nominal``, ``hil run faults_drop`` (30 % of the buff
 and ``hil run offload`` (a 50 MB transfer, both modems killed and restarted) and their
 metrics.json (without ``wall_s`` and the pids) were hashed on commit 4658c07, before ``hil/``
 was cut into rooms (issue 19), the offload's metrics.json again for issue 20 (its ``data``
-changed on purpose); a change of the harness that moves any of them fails here.
+changed on purpose), and the three metrics.json for issue 24 (each service's
+``deadline_misses`` added, 0 in all three: with that key removed each gives its digest of
+before); a change of the harness that moves any of them fails here.
 The numbers depend on the numeric stack too: when the digests differ *and* the installed
 numpy, scipy, osqp or filterpy is not the one they were made with, the test cannot tell the
 harness from the stack and skips, naming both (re-make the digests with that stack:
@@ -29,17 +31,17 @@ pytestmark = pytest.mark.multiproc
 DIGESTS: dict[str, tuple[str, str]] = {  # scenario: (series.csv, metrics.json), SHA-256
     "nominal": (
         "8ab080e226b634a148648b26f52bd2b307ffc628e55975dd2e1c3d8f5c8f8185",
-        "d64b5c786880593759791b727f3d7bda0874e4f55ecae600098c9c0178b58d6a",
+        "628e28442a28782b7b1993264f9add314ef696010d36c9479dc28813a8953701",
     ),
     "faults_drop": (
         "c837f898d6796b84fe605ae1b5235030efd23e639bcdc1c0c9d254b636fba0f6",
-        "fa8e1de9f48155a11c598c057ac56bba38c39fc7ccd15d2094be71bc43cbdae7",
+        "f8a83b2b85a091e6ce7fa66cea5e02437ca168c6552fa7fd907f018a5e913b0f",
     ),
     "offload": (
         "3b72ef13b1e43b2c97de7e519d8f2f0e0f9ba8d02d3ddc49786ddd6b31a17a5d",
         # metrics.json re-made for issue 20: the offload's data block changed (frames of 256 B
         # chosen for goodput, counters from the journals, the goodput bound); series.csv not
-        "67818095fc5642436e552ce7ce7ea05fc2d1fdbea25ae90edf0df14bdce06c48",
+        "93f8138ed0897872f51b3400bbc5cec4f367d763e7e7cab6cf30de4c53dcfea1",
     ),
 }
 STACK = {"numpy": "2.4.6", "scipy": "1.17.1", "osqp": "1.1.3", "filterpy": "2.0.0"}

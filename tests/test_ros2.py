@@ -171,7 +171,7 @@ def test_a_node_killed_mid_run_costs_deadline_misses_not_the_run(
         run = _hil(ros, log, "run", "nominal", "--external", "controller", "--ros2", "--clock",
                    "lockstep", "--duration", "10", "--out", str(out))  # fmt: skip
         try:
-            wait_text(log, "t =    3.0", 240, run)
+            wait_text(log, "t =    3.", 240, run)  # a progress line between 3 and 4 s
             node.send_signal(signal.SIGKILL)  # no goodbye: its endpoints time out
             node.wait(timeout=10)
             assert run.wait(timeout=600) == 0, log.read_text()

@@ -193,7 +193,7 @@ class Spawner:
             if name in self.opts.external or any(name in g for g in self.groups):
                 continue
             if name in self.opts.ros2_front:
-                self._spawn_ros2(name, name, ["--front", name], cfg_dir, log_dir, epoch)
+                self._spawn_ros2(name, ["--front", name], cfg_dir, log_dir, epoch)
                 continue
             self.procs[name] = self._popen(
                 [f"services.{name}", "--config", str(path)], log_dir / f"{name}.log", "wb"
@@ -201,11 +201,10 @@ class Spawner:
         for group in self.groups:
             self._spawn_group(group, cfg_dir, log_dir)
         if self.opts.ros2_observer:
-            self._spawn_ros2(ROS2_OBSERVER, ROS2_OBSERVER, [], cfg_dir, log_dir, epoch)
+            self._spawn_ros2(ROS2_OBSERVER, [], cfg_dir, log_dir, epoch)
 
     def _spawn_ros2(
-        self, name: str, identity: str, front: list[str], cfg_dir: Path, log_dir: Path,
-        epoch: float,
+        self, name: str, front: list[str], cfg_dir: Path, log_dir: Path, epoch: float
     ) -> None:
         """The ROS 2 bridge (services/ros2) as ``name``, with its own config file
         (``config/ros2-NAME.json``; ``config/NAME.json`` keeps the project's service config,
@@ -216,7 +215,7 @@ class Spawner:
             clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
         )
         path = cfg_dir / f"ros2-{name}.json"
-        self._write_config(path, identity, Ros2Config(), runtime)
+        self._write_config(path, name, Ros2Config(), runtime)
         self.procs[name] = self._popen(
             ["services.ros2", *front, "--config", str(path)], log_dir / f"{name}.log", "wb"
         )
