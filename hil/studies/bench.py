@@ -47,7 +47,9 @@ the numbers reached):
 * ``sweep_sim_s_per_wall_s_jobs1`` / ``_jobs2``: `hil sweep` throughput, simulated seconds per
   wall second of the whole sweep (start-up, shut-down and plots included), 4 runs of 30 s in
   the sweep's default layout (each run's services in one process), and
-  ``sweep_jobs2_speedup``, their ratio;
+  ``sweep_jobs2_speedup``, their ratio; the same sweep on a Dask LocalCluster of 2 workers
+  (`hil sweep --cluster local:2`, its start-up included): ``sweep_cluster2_speedup`` over
+  --jobs 1, and ``sweep_cluster2_over_jobs2``, that over ``sweep_jobs2_speedup``;
 * ``bench_machine_loop_ns`` (and ``_end``): ns per iteration of an empty Python loop at the
   start and the end, so that a slow machine can be told from a regression;
 * ``platform``: the machine's own scheduling noise with no Zenoh and no project code (a process
@@ -117,6 +119,8 @@ KEYS = (
     "sweep_sim_s_per_wall_s_jobs1",
     "sweep_sim_s_per_wall_s_jobs2",
     "sweep_jobs2_speedup",
+    "sweep_cluster2_speedup",
+    "sweep_cluster2_over_jobs2",
 )
 """Every key of ``hil bench --json`` that the issues ask for (others give context)."""
 
@@ -744,6 +748,49 @@ def _measure_sweep(
     doc["sweep_jobs2_speedup"] = _ratio(
         doc["sweep_sim_s_per_wall_s_jobs2"], doc["sweep_sim_s_per_wall_s_jobs1"]
     )
+    _measure_sweep_cluster(doc, base, sets, seeds, duration_s, out_dir, progress)
+
+
+def _measure_sweep_cluster(
+    doc: dict[str, Any],
+    base: Scenario,
+    sets: list[tuple[str, list[Any]]],
+    seeds: tuple[int, ...],
+    duration_s: float,
+    out_dir: Path,
+    progress: bool,
+) -> None:
+    """The same sweep on a Dask LocalCluster of 2 workers (`hil sweep --cluster local:2`,
+    the cluster's start-up included): ``sweep_cluster2_speedup`` over --jobs 1, and
+    ``sweep_cluster2_over_jobs2``, that over ``sweep_jobs2_speedup`` (what Dask costs)."""
+    from hil.studies.cluster import ClusterSpec
+    from hil.studies.sweep import sweep
+
+    try:
+        import distributed  # noqa: F401 - only whether the cluster extra is there
+    except ImportError:
+        doc["sweep_cluster2_speedup"] = doc["sweep_cluster2_over_jobs2"] = None
+        doc["sweep"]["cluster2"] = {"skipped": "no dask: pip install -e '.[cluster]'"}
+        return
+    runs = doc["sweep"]["runs"]
+    _progress(progress, f"hil sweep, {runs} runs of {duration_s:g} s, --cluster local:2 ...")
+    t0 = time.monotonic()
+    results = sweep(
+        base, sets, out_dir / "sweep-cluster2", seeds=seeds, duration_s=duration_s,
+        progress=False, cluster=ClusterSpec(cluster="local", workers=2),
+    )  # fmt: skip
+    wall = time.monotonic() - t0
+    doc["sweep"]["cluster2"] = {
+        "wall_s": wall,
+        "failed": sum(r["status"] != "ok" for r in results),
+    }
+    doc["sweep_sim_s_per_wall_s_cluster2"] = len(results) * duration_s / wall
+    doc["sweep_cluster2_speedup"] = _ratio(
+        doc["sweep_sim_s_per_wall_s_cluster2"], doc["sweep_sim_s_per_wall_s_jobs1"]
+    )
+    doc["sweep_cluster2_over_jobs2"] = _ratio(
+        doc["sweep_cluster2_speedup"], doc["sweep_jobs2_speedup"]
+    )
 
 
 TARGETS: dict[str, tuple[str, Any]] = {
@@ -755,6 +802,7 @@ TARGETS: dict[str, tuple[str, Any]] = {
     "e2e_grouped_over_bare": ("<=", 1.25),
     "e2e_all_over_bare": ("<=", 1.25),
     "sweep_jobs2_speedup": (">=", 1.4),
+    "sweep_cluster2_over_jobs2": (">=", 0.9),
     "e2e_ms_p99": ("<=", 5.0),
     "e2e_ms_p99_mpc": ("<=", 5.0),
     "deadline_miss_frac": ("<=", 0.0),

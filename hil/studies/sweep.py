@@ -29,6 +29,7 @@ import csv
 import itertools
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -43,6 +44,7 @@ from typing import Any
 import yaml
 
 from hil.harness.scenario import Scenario
+from hil.studies.cluster import ClusterSpec, Task, project_fingerprint, run_tasks
 from shared.config import from_mapping, to_mapping
 from shared.names import SERVICES
 
@@ -242,6 +244,8 @@ class _Runner:
                 doc = json.loads(metrics_path.read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 status = "no metrics.json"
+        if reused:
+            status = kept_status(doc)
         with self.lock:
             self.done += 1
             if self.progress:
@@ -393,7 +397,7 @@ def write_tables(
     cols = list(dict.fromkeys([*TABLE_METRICS, *metrics, "restarts", "wall_s"]))
     with (out / "sweep.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow([*keys, "controller", "seed", "status", *cols, "dir"])
+        w.writerow([*keys, "controller", "seed", "status", "complete", *cols, "dir"])
         for r in results:
             p: Point = r["point"]
             m = r["metrics"]
@@ -403,6 +407,7 @@ def write_tables(
                     p.controller,
                     p.seed,
                     r["status"],
+                    bool(m.get("complete", r["status"] == "ok")) and r["status"] == "ok",
                     *("" if m.get(c) is None else m.get(c) for c in cols),
                     r["dir"],
                 ]
@@ -502,29 +507,25 @@ def sweep(
     progress: bool = True,
     run_args: Sequence[str] = (),
     separate: bool = False,
+    cluster: ClusterSpec | None = None,
 ) -> list[dict[str, Any]]:
     """Run the grid and write the tables and the plot (see the module docstring).
     ``run_args``: extra `hil run` options for every run (e.g. ``--group all``); without a
-    ``--group`` among them each run's services share one process unless ``separate``."""
+    ``--group`` among them each run's services share one process unless ``separate``.
+    ``cluster``: the runs as Dask tasks (:mod:`hil.studies.cluster`) instead of ``jobs``
+    local processes; the tables are the same."""
     points = build_grid(base, sets, controllers, seeds, duration_s)
     (out / "points").mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    write_plan(out, base, sets, controllers, seeds, duration_s, metrics, run_args, separate)
     layout: Callable[[Scenario], list[str]] | None = None
     if not separate and "--group" not in run_args:
         layout = one_process_args
-    runner = _Runner(out, jobs, progress, run_args, layout)
     t0 = time.monotonic()
-    if progress:
-        print(f"sweep: {len(points)} runs, {jobs} at a time, into {out}/", file=sys.stderr)
-    pool = ThreadPoolExecutor(max_workers=jobs)
-    try:
-        futures = [pool.submit(runner.run_point, p, len(points), i) for i, p in enumerate(points)]
-        results = [f.result() for f in futures]
-    except KeyboardInterrupt:
-        runner.interrupt()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+    if cluster is not None:
+        results = _sweep_on_cluster(points, out, cluster, run_args, layout, progress)
+    else:
+        results = _sweep_here(points, out, jobs, run_args, layout, progress)
     keys = [k for k, _ in sets]
     rows = write_tables(out, results, keys, metrics, len(seeds))
     plot_sweep(out / "sweep.png", rows, keys, metrics)
@@ -536,6 +537,7 @@ def sweep(
         "seeds": list(seeds),
         "duration_s": duration_s if duration_s is not None else base.duration_s,
         "jobs": jobs,
+        "cluster": None if cluster is None else (cluster.scheduler or cluster.cluster),
         "run_args": list(run_args),
         "layout": "separate" if separate else ("one process" if layout else "given groups"),
         "runs": len(points),
@@ -546,5 +548,165 @@ def sweep(
     return results
 
 
+def _sweep_here(
+    points: Sequence[Point],
+    out: Path,
+    jobs: int,
+    run_args: Sequence[str],
+    layout: Callable[[Scenario], list[str]] | None,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    """The grid as ``jobs`` local `hil run` processes at a time (`hil sweep --jobs`)."""
+    runner = _Runner(out, jobs, progress, run_args, layout)
+    if progress:
+        print(f"sweep: {len(points)} runs, {jobs} at a time, into {out}/", file=sys.stderr)
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
+        futures = [pool.submit(runner.run_point, p, len(points), i) for i, p in enumerate(points)]
+        results = [f.result() for f in futures]
+    except KeyboardInterrupt:
+        runner.interrupt()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return results
 
 
+def kept_status(doc: dict[str, Any]) -> str:
+    """The status of a run kept from before (its metrics.json): "ok", or why it failed."""
+    if doc.get("complete", True) is not False:
+        return "ok"
+    return f"failed (before): {doc.get('reason') or 'incomplete'}"
+
+
+def finished_run(out: Path, p: Point) -> dict[str, Any] | None:
+    """The metrics of ``p``'s run if ``OUT/runs/<label>/`` holds a finished one for the same
+    scenario (a resumed sweep keeps it), else None."""
+    run_dir = out / "runs" / p.label
+    if not _same_scenario(run_dir / "scenario.json", to_mapping(p.scenario)):
+        return None
+    try:
+        doc: dict[str, Any] = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return doc
+
+
+def _sweep_on_cluster(
+    points: Sequence[Point],
+    out: Path,
+    spec: ClusterSpec,
+    run_args: Sequence[str],
+    layout: Callable[[Scenario], list[str]] | None,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    """The grid as Dask tasks (:mod:`hil.studies.cluster`): finished runs are kept, the
+    others submitted; each result is written into ``OUT/runs/<label>/`` as it comes."""
+    results: dict[str, dict[str, Any]] = {}
+    todo: list[Task] = []
+    fingerprint = project_fingerprint()
+    for i, p in enumerate(points):
+        run_dir = out / "runs" / p.label
+        mapping = to_mapping(p.scenario)
+        (out / "points" / f"{p.label}.json").write_text(json.dumps(mapping, indent=1), "utf-8")
+        done = finished_run(out, p)
+        if done is not None:
+            results[p.label] = {"point": p, "status": kept_status(done), "metrics": done,
+                                "dir": str(run_dir)}  # fmt: skip
+            continue
+        extra = layout(p.scenario) if layout is not None else []
+        todo.append(Task(p.label, mapping, f"sweep{i}", (*run_args, *extra), fingerprint,
+                         spec.figure))  # fmt: skip
+    by_label = {p.label: p for p in points}
+    if progress:
+        kept = len(points) - len(todo)
+        print(f"sweep: {len(points)} runs into {out}/" + (
+            f"; {kept} finished before (kept), submitting {len(todo)}" if kept else ""
+        ), file=sys.stderr, flush=True)  # fmt: skip
+
+    def on_result(t: Task, res: dict[str, Any]) -> None:
+        p = by_label[t.label]
+        run_dir = out / "runs" / p.label
+        results[p.label] = _write_run(run_dir, p, res)
+
+    if todo:
+        run_tasks(todo, spec, on_result, progress)
+    return [results[p.label] for p in points]
+
+
+def _write_run(run_dir: Path, p: Point, res: dict[str, Any]) -> dict[str, Any]:
+    """A worker's result as the run folder `hil run` would have left (metrics.json last, so
+    that a folder with one is a finished run), and the sweep's row for it."""
+    tmp = run_dir.with_name(run_dir.name + ".part")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    (tmp / "scenario.json").write_text(json.dumps(to_mapping(p.scenario), indent=1), "utf-8")
+    (tmp / "hil.log").write_text(f"{res.get('log', '')}\n(ran on {res.get('worker')})\n", "utf-8")
+    if res.get("series"):
+        (tmp / "series.csv").write_text(res["series"], encoding="utf-8")
+    if res.get("figure"):
+        (tmp / "figure.png").write_bytes(res["figure"])
+    doc: dict[str, Any] = {}
+    status = res["status"]
+    if res.get("metrics"):
+        try:
+            doc = json.loads(res["metrics"])
+        except ValueError:
+            status = "metrics.json from the worker is not JSON"
+        else:  # a failed run's too (complete: false, its reason): a finished row
+            (tmp / "metrics.json").write_text(res["metrics"], encoding="utf-8")
+    shutil.rmtree(run_dir, ignore_errors=True)
+    tmp.rename(run_dir)
+    return {"point": p, "status": status, "metrics": doc, "dir": str(run_dir)}
+
+
+PLAN = "sweep-plan.json"
+"""What `hil sweep --resume OUT` needs to rebuild the grid: written when a sweep starts."""
+
+
+def write_plan(
+    out: Path,
+    base: Scenario,
+    sets: Sequence[tuple[str, list[Any]]],
+    controllers: Sequence[str],
+    seeds: Sequence[int],
+    duration_s: float | None,
+    metrics: Sequence[str],
+    run_args: Sequence[str],
+    separate: bool,
+) -> None:
+    plan = {
+        "scenario": to_mapping(base),
+        "sets": [[k, v] for k, v in sets],
+        "controllers": list(controllers),
+        "seeds": list(seeds),
+        "duration_s": duration_s,
+        "metrics": list(metrics),
+        "run_args": list(run_args),
+        "separate": separate,
+    }
+    (out / PLAN).write_text(json.dumps(plan, indent=1) + "\n", encoding="utf-8")
+
+
+def read_plan(out: Path) -> dict[str, Any]:
+    """The plan of the sweep in ``out`` (see :data:`PLAN`), its scenario a :class:`Scenario`.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, when it is missing or not a plan.
+    """
+    path = out / PLAN
+    try:
+        plan: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+        plan["scenario"] = from_mapping(Scenario, plan["scenario"], where=str(path))
+        plan["sets"] = [(k, list(v)) for k, v in plan["sets"]]
+        keys = ("controllers", "seeds", "duration_s", "metrics", "run_args", "separate")
+        missing = [k for k in keys if k not in plan]
+        if missing:
+            raise KeyError(", ".join(missing))
+    except FileNotFoundError:
+        raise ValueError(f"{path} does not exist: is {out} the --out of a `hil sweep`?") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path} is not a sweep plan ({type(exc).__name__}: {exc})") from None
+    return plan
