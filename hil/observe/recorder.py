@@ -75,8 +75,10 @@ class _RunLink:
                 alive_key(self.cfg.prefix, self.cfg.vehicle, "*"), on_alive, history=True
             )
         self._barrier()
-        if self._wait_linked():
+        zids = self._wait_linked()
+        if zids:
             self._barrier()
+            self._peer_barrier(zids)
 
     def _barrier(self) -> None:
         """A round trip to the router: it has processed our subscription when it answers."""
@@ -85,11 +87,11 @@ class _RunLink:
             for _reply in self.session.get(f"@/{zid}/router", timeout=2.0):
                 pass
 
-    def _wait_linked(self, timeout_s: float = 3.0) -> bool:
+    def _wait_linked(self, timeout_s: float = 3.0) -> set[str]:
         """Wait until this session has a direct link to every service that answers its status
         query (peers publish to each other directly: until the link is up, a service may not
-        yet know of our subscription and its first messages would miss us). Returns whether
-        there were services to wait for."""
+        yet know of our subscription and its first messages would miss us). Returns the
+        services' session ids (empty: none to wait for)."""
         assert self.session is not None
         info = self.session.info
         key = status_key(self.cfg.prefix, self.cfg.vehicle, "*")
@@ -99,7 +101,22 @@ class _RunLink:
             if zids <= {str(z) for z in info.peers_zid()}:
                 break
             time.sleep(0.01)
-        return bool(zids)
+        return zids
+
+    def _peer_barrier(self, zids: set[str], timeout_s: float = 5.0) -> None:
+        """A round trip to every service over its new direct link: a service answers our
+        status query after it has taken in our subscription, which went before the query on
+        that link. Without it, a service on a loaded machine could still publish its first
+        messages of the run (tick 1's fix, its thrust) to the subscribers it knew before ours
+        (seen: 59 of 60 recorded under ``tools/busy``)."""
+        assert self.session is not None
+        key = status_key(self.cfg.prefix, self.cfg.vehicle, "*")
+        deadline = time.monotonic() + timeout_s
+        answered: set[str] = set()
+        while not zids <= answered and time.monotonic() < deadline:
+            left = max(deadline - time.monotonic(), 0.1)
+            answered |= {str(r["zid"]) for r in query_json(self.session, key, min(left, 1.0))
+                         if r.get("zid")}  # fmt: skip
 
     def unsubscribe(self) -> None:
         """Stop taking samples in (the session stays open)."""
