@@ -208,14 +208,32 @@ def _client(spec: ClusterSpec, say: Callable[[str], None]) -> tuple[Any, Any]:
         slurm.scale(jobs=spec.workers)
         return Client(slurm), slurm
     say(f"sweep: starting a LocalCluster of {spec.workers} workers on 127.0.0.1")
-    local = LocalCluster(
-        n_workers=spec.workers,
-        threads_per_worker=1,  # one run per worker: a run's services want the cores
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",
-    )
+    import dask
+
+    # The workers share the machine with the runs: Dask's own sampling (a profiler every
+    # 10 ms, memory and system monitors) took CPU the runs wanted.
+    with dask.config.set(LOCAL_QUIET):
+        local = LocalCluster(
+            n_workers=spec.workers,
+            threads_per_worker=1,  # one run per worker: a run's services want the cores
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+        )
     return Client(local), local
+
+
+LOCAL_QUIET = {
+    # Forked from the sweep's process (no Zenoh session or other thread of ours is open then)
+    # instead of spawned: 0.1 s to start two workers instead of 0.7, 0.04 s to close instead
+    # of 0.2 (measured here), which a short sweep's wall time shows.
+    "distributed.worker.multiprocessing-method": "fork",
+    "distributed.worker.profile.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.admin.system-monitor.gil.enabled": False,
+}
+"""Dask settings of the LocalCluster a sweep starts: its sampling off or slowed down."""
 
 
 def check_workers(client: Any, fingerprint: str) -> int:
