@@ -208,7 +208,7 @@ def test_a_run_that_fails_on_its_own_is_a_row_not_a_retry(
     ("args", "message"),
     [
         (("--cluster", "local:0"), "N must be >= 1"),
-        (("--cluster", "pbs"), "local, local:N or slurm"),
+        (("--cluster", "pbs"), "local, local:N, slurm or slurm:N"),
         (("--cluster", "local", "--scheduler", "tcp://127.0.0.1:9"), "choose one"),
         (("--scheduler", "127.0.0.1:8786"), "an address like tcp://HOST:8786"),
         (("--figures",), "--figures is for --cluster/--scheduler"),

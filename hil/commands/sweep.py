@@ -74,9 +74,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     where.add_argument(
         "--cluster",
-        metavar="local[:N]|slurm",
+        metavar="local[:N]|slurm[:N]",
         help="start a cluster for the sweep: local (a LocalCluster of N worker processes on "
-        "127.0.0.1, default the CPU count) or slurm (dask-jobqueue, from your jobqueue.yaml)",
+        "127.0.0.1, default the CPU count) or slurm (N SLURM jobs, default 1, through "
+        "dask-jobqueue and your jobqueue.yaml)",
     )
     where.add_argument(
         "--scheduler",

@@ -156,7 +156,8 @@ def run_on_worker(task: dict[str, Any]) -> dict[str, Any]:
 class ClusterSpec:
     """Where the tasks go: ``scheduler`` (an address, ``tcp://HOST:8786``), or ``cluster``:
     ``local`` (a LocalCluster of ``workers`` processes, one thread each, on 127.0.0.1) or
-    ``slurm`` (dask-jobqueue's SLURMCluster, configured by the user's jobqueue.yaml)."""
+    ``slurm`` (dask-jobqueue's SLURMCluster of ``workers`` jobs, configured by the user's
+    jobqueue.yaml)."""
 
     scheduler: str | None = None
     cluster: str | None = None
@@ -165,14 +166,14 @@ class ClusterSpec:
 
 
 def parse_cluster(text: str) -> tuple[str, int]:
-    """``local`` / ``local:N`` / ``slurm`` -> (kind, workers); ValueError naming the text."""
+    """``local[:N]`` (N worker processes, default the CPU count) or ``slurm[:N]`` (N SLURM
+    jobs, default 1, each sized by jobqueue.yaml) -> (kind, N); ValueError naming the text."""
     kind, _, n = text.partition(":")
     if kind not in ("local", "slurm"):
-        raise ValueError(f"--cluster {text!r}: local, local:N or slurm")
-    if kind == "slurm" and n:
-        raise ValueError(f"--cluster {text!r}: slurm takes no count (jobqueue.yaml sizes it)")
+        raise ValueError(f"--cluster {text!r}: local, local:N, slurm or slurm:N")
+    default = (os.cpu_count() or 1) if kind == "local" else 1
     try:
-        workers = int(n) if n else (os.cpu_count() or 1)
+        workers = int(n) if n else default
     except ValueError:
         raise ValueError(f"--cluster {text!r}: N must be a whole number") from None
     if workers < 1:
