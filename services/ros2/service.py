@@ -121,7 +121,7 @@ class _Bridge(Service[Ros2Config]):
         message of that trigger, if one was published."""
         items = self._built(t_s)
         held = [i for i in items if i[0] == trigger][-1:]
-        first = [i for i in items if i not in held]
+        first = [i for i in items if not (held and i is held[0])]  # by identity: no msg ==
         if self.lockstep:
             self.ros.publish(CLOCK_TOPIC, clock(t_s))
         for topic, ros_msg, _ in first:
