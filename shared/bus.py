@@ -34,6 +34,7 @@ from typing import Any, Literal
 import zenoh
 
 from shared.config import require
+from shared.names import SHARED_SERVICES, SHARED_TOPICS
 from shared.plausibility import UNTRUSTED_CODES, reject_code
 from shared.protocol import (
     Message,
@@ -75,9 +76,13 @@ class BusConfig:
     # --secure (docs/security.md): mutual TLS with these files and the access-control policy.
     security: SecurityConfig | None = None
     lease_s: float = 60.0
+    # A fleet's shared id (docs/fleet.md): the key chunk under which the shared ship and the
+    # tick are (shared.names.SHARED_TOPICS). Empty: the vehicle's own (one vehicle).
+    fleet: str = ""
 
     def __post_init__(self) -> None:
         require(0.5 <= self.lease_s <= 3600, "lease_s", "must be in [0.5, 3600] s")
+        require("/" not in self.fleet, "fleet", "one key chunk, or empty")
         require(bool(self.prefix) and "/" not in self.prefix, "prefix", "one non-empty chunk")
         require(bool(self.vehicle) and "/" not in self.vehicle, "vehicle", "one non-empty chunk")
         for ep in (*self.connect, *self.listen):
@@ -85,6 +90,19 @@ class BusConfig:
         if self.security is not None:
             bad = insecure_endpoints((*self.connect, *self.listen))
             require(not bad, "endpoints", f"{', '.join(bad)}: a secure session uses tls/ only")
+
+    @property
+    def shared_id(self) -> str:
+        """The key chunk of the shared topics and services: the fleet's, else the vehicle's."""
+        return self.fleet or self.vehicle
+
+    def topic_vehicle(self, topic: str) -> str:
+        """The key chunk under which this session reads ``topic`` (a topic name)."""
+        return self.shared_id if topic in SHARED_TOPICS else self.vehicle
+
+    def service_vehicle(self, service: str) -> str:
+        """The key chunk of ``service``'s done, status and token, as seen from here."""
+        return self.shared_id if service in SHARED_SERVICES else self.vehicle
 
 
 ZENOH_RUNTIME_DEFAULT = (

@@ -40,7 +40,7 @@ import logging
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -49,6 +49,7 @@ import zenoh
 
 from shared.bus import Bus, BusConfig, TopicPublisher, use_zenoh_runtime, zenoh_config
 from shared.config import ConfigError, from_mapping, load_yaml
+from shared.names import member_id
 from shared.protocol import TOPICS, Topic, done_key
 from shared.runtime import RuntimeConfig, Service
 
@@ -214,34 +215,39 @@ class GroupBus(Bus):
 
 
 def member_keys(
-    classes: Sequence[type[Service[Any]]], prefix: str, vehicle: str
+    members: Sequence[tuple[type[Service[Any]], BusConfig]],
 ) -> dict[str, dict[str, list[str]]]:
-    """Per member, the keys it puts (outputs, done) and reads (inputs, upstream dones): what
-    a group's session must be allowed, as the union over its members (``--secure``)."""
+    """Per member (``NAME``, or ``NAME@VEHICLE`` when the group holds several vehicles' or a
+    fleet's: docs/fleet.md), the keys it puts (outputs, done) and reads (inputs, upstream
+    dones), each under its own bus's key chunks: what the group produces in memory, and what
+    its session must be allowed, as the union over its members (``--secure``)."""
     out: dict[str, dict[str, list[str]]] = {}
-    for cls in classes:
-        puts = [TOPICS[n].key(prefix, vehicle) for n in cls.OUTPUTS]
-        puts.append(done_key(prefix, vehicle, cls.NAME))
-        reads = [TOPICS[n].key(prefix, vehicle) for n in cls.INPUTS]
-        reads += [done_key(prefix, vehicle, s) for s in (*cls.SAME_TICK, *cls.PREV_TICK)]
-        out[cls.NAME] = {"put": puts, "read": reads}
+    for cls, cfg in members:
+        p, v = cfg.prefix, cfg.vehicle
+        puts = [TOPICS[n].key(p, v) for n in cls.OUTPUTS]
+        puts.append(done_key(p, v, cls.NAME))
+        reads = [TOPICS[n].key(p, cfg.topic_vehicle(n)) for n in cls.INPUTS]
+        reads += [done_key(p, cfg.service_vehicle(s), s) for s in (*cls.SAME_TICK, *cls.PREV_TICK)]
+        out[member_id(cls.NAME, v, cfg.shared_id)] = {"put": puts, "read": reads}
     return out
 
 
 class Group:
     """One process's session, links and lock, shared by the members' :class:`GroupBus`."""
 
-    def __init__(self, cfg: BusConfig, classes: Sequence[type[Service[Any]]]) -> None:
-        self.check_names(classes)
-        keys = member_keys(classes, cfg.prefix, cfg.vehicle)
+    def __init__(
+        self, cfg: BusConfig, members: Sequence[tuple[type[Service[Any]], BusConfig]]
+    ) -> None:
+        self.check_names(members)
+        keys = member_keys(members)
         self.links = LocalLinks(k for v in keys.values() for k in v["put"])
         self.lock = GroupLock(self.links)
         use_zenoh_runtime()  # as Bus does: the group's session is the process's first
         self.session = zenoh.open(zenoh_config(cfg))
 
     @staticmethod
-    def check_names(classes: Sequence[type[Service[Any]]]) -> None:
-        names = [c.NAME for c in classes]
+    def check_names(members: Sequence[tuple[type[Service[Any]], BusConfig]]) -> None:
+        names = [member_id(c.NAME, b.vehicle, b.shared_id) for c, b in members]
         if len(set(names)) != len(names):
             raise ValueError(f"a service appears twice in the group {', '.join(names)}")
 
@@ -284,12 +290,14 @@ def load_member(cls: type[Service[Any]], path: Path) -> MemberConfig:
 
 
 def _parse_members(argv: Sequence[str]) -> list[tuple[str, Path]]:
+    """``NAME=CONFIG`` items -> (service name, config path); a fleet member's ``NAME`` may be
+    ``service@vehicle`` (the vehicle is then read from its config's bus section)."""
     out = []
     for item in argv:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise ValueError(f"{item!r}: expected NAME=CONFIG, e.g. localizer=localizer.json")
-        out.append((name, Path(path)))
+        out.append((name.partition("@")[0], Path(path)))
     return out
 
 
@@ -310,11 +318,15 @@ def _load_members(
     if unknown:
         raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(classes)}")
     members = [load_member(classes[n], p) for n, p in pairs]
-    bus_cfgs = {m.bus for m in members}
+    # One session for all: the bus sections may differ only in the vehicle (a fleet's
+    # members, docs/fleet.md), whose keys each member's own bus builds.
+    bus_cfgs = {replace(m.bus, vehicle="-") for m in members}
     if len(bus_cfgs) != 1:
         raise ValueError("the members' bus sections differ: a group has one session")
-    Group.check_names([m.cls for m in members])
-    return "+".join(n for n, _ in pairs), members
+    Group.check_names([(m.cls, m.bus) for m in members])
+    labels = [member_id(m.cls.NAME, m.bus.vehicle, m.bus.shared_id) for m in members]
+    label = "+".join(labels) if len(labels) <= 7 else f"{len(labels)} services"
+    return label, members
 
 
 def _start_members(
@@ -330,14 +342,14 @@ def _start_members(
     runners: list[Runner] = []
     group: Group | None = None
     try:
-        group = Group(bus_cfg, [m.cls for m in members])
+        group = Group(bus_cfg, [(m.cls, m.bus) for m in members])
         for m in members:
-            gbus = GroupBus(bus_cfg, m.cls.NAME, group)
+            gbus = GroupBus(m.bus, m.cls.NAME, group)
             if m.faults:
                 from shared.faults import install_faults
 
                 install_faults(gbus, m.faults, m.runtime.seed, m.runtime.start_tick)
-            runners.append(Runner(m.cls, m.service, bus_cfg, m.runtime, bus=gbus, lock=group.lock))
+            runners.append(Runner(m.cls, m.service, m.bus, m.runtime, bus=gbus, lock=group.lock))
     except Exception as exc:
         print(f"group {label}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         for r in runners:
@@ -382,7 +394,7 @@ def _serve(label: str, group: Group, runners: Sequence[Runner]) -> int:
     log.info(
         "group %s stopped (%d messages handed over in memory; %d Zenoh puts, %d flushes of "
         "held puts)", label, links.delivered, links.sent, links.flushes,
-    )
+    )  # fmt: skip
     return 1 if died else 0
 
 

@@ -460,17 +460,22 @@ class Runner:
         prefix, vehicle = bus_cfg.prefix, bus_cfg.vehicle
         self.clock = RealtimeClock(runtime)
         self._done_key = done_key(prefix, vehicle, service_cls.NAME)
-        self._tick_key = TOPICS["tick"].key(prefix, vehicle)
+        self._tick_key = TOPICS["tick"].key(prefix, bus_cfg.topic_vehicle("tick"))
         self.bus.status_extra = self._status
         # Messages are handled on Zenoh's receive thread as they arrive (Bus.subscribe_direct);
         # the main thread runs the realtime timers. The lock keeps the two from interleaving
         # inside the service. Everything above is set before the first message can arrive.
         self._lock: AbstractContextManager[Any] = threading.Lock() if lock is None else lock
-        subs = [(TOPICS[n].key(prefix, vehicle), n) for n in service_cls.INPUTS]
+        # In a fleet the tick and the ship's topics are read under the fleet's shared id
+        # (docs/fleet.md); with one vehicle that id is the vehicle's own.
+        subs = [(TOPICS[n].key(prefix, bus_cfg.topic_vehicle(n)), n) for n in service_cls.INPUTS]
         if not self.barrier.tick_from_dones:
-            subs.append((TOPICS["tick"].key(prefix, vehicle), _TICK_TAG))
+            subs.append((self._tick_key, _TICK_TAG))
         if runtime.clock == "lockstep":
-            subs += [(done_key(prefix, vehicle, s), _DONE_TAG + s) for s in self.barrier.dones]
+            subs += [
+                (done_key(prefix, bus_cfg.service_vehicle(s), s), _DONE_TAG + s)
+                for s in self.barrier.dones
+            ]
         for key, tag in subs:
             self.bus.subscribe_direct(key, tag, self._deliver)
 
@@ -692,7 +697,8 @@ class Runner:
         if self.runtime.start == "immediately":
             log.warning(
                 "%s: bench mode (start: immediately): t = 0 is this process's own start, "
-                "not the run's epoch; other services will disagree", self.cls.NAME,
+                "not the run's epoch; other services will disagree",
+                self.cls.NAME,
             )
         while not self.stop.is_set():
             if self.epoch is not None:
@@ -706,7 +712,9 @@ class Runner:
                     waited = t_wait - t_wait0
                     log.info(
                         "%s waiting for the clock master's time beacon on %s (%.0f s)",
-                        self.cls.NAME, self._tick_key, waited,
+                        self.cls.NAME,
+                        self._tick_key,
+                        waited,
                     )
                     next_wait_log = t_wait + 10.0
             if timeout > 0:
@@ -791,8 +799,9 @@ def _parse_args(name: str, argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--prefix", default=env("HIL_PREFIX"), help="key prefix [HIL_PREFIX]")
     p.add_argument("--vehicle", default=env("HIL_VEHICLE"), help="vehicle id [HIL_VEHICLE]")
     # A string default goes through type=int too, so a bad HIL_SEED is an argparse error.
-    p.add_argument("--seed", type=int, default=env("HIL_SEED") or None,
-                   help="random seed [HIL_SEED]")
+    p.add_argument(
+        "--seed", type=int, default=env("HIL_SEED") or None, help="random seed [HIL_SEED]"
+    )
     return p.parse_args(argv)
 
 
@@ -965,7 +974,10 @@ def open_retrying(factory: Callable[[], T], name: str, bus_cfg: BusConfig) -> T 
             if attempt % 20 == 0:
                 log.warning(
                     "%s: cannot open a %s session to %s (%s); retrying until it answers",
-                    name, bus_cfg.mode, where, exc,
+                    name,
+                    bus_cfg.mode,
+                    where,
+                    exc,
                 )
         delay = CONNECT_RETRY_S[min(attempt, len(CONNECT_RETRY_S) - 1)]
         attempt += 1

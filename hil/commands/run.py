@@ -145,10 +145,13 @@ def _add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--group",
         action="append",
-        metavar="NAME,NAME[,...]|all",
+        metavar="NAME,NAME[,...]|all|vehicle",
         help="run these services in one process, linked in memory (repeatable; `all` for one "
-        "process; default: the scenario's `processes` section, else one process per service). "
-        "The series is the same; monitor, record, check and --external keep working",
+        "process; `vehicle` for a vehicle's six services without the ship; default: the "
+        "scenario's `processes` section, else one process per service). In a fleet a group "
+        "is made for each vehicle, and `all` puts the whole fleet in one process "
+        "(docs/fleet.md). The series is the same; monitor, record, check and --external keep "
+        "working",
     )
 
 
@@ -329,7 +332,7 @@ def _groups(args: argparse.Namespace) -> tuple[tuple[str, ...], ...] | None:
         if any(not n.strip() for n in g.split(",")):
             raise _UsageError(
                 f"--group {g!r}: an empty service name; give NAME,NAME[,...] of "
-                f"{', '.join(SERVICES)}, or all"
+                f"{', '.join(SERVICES)}, or all, or vehicle"
             )
 
     try:
@@ -395,7 +398,12 @@ def _execute(args: argparse.Namespace, plan: _Plan) -> int:
         return 1
     if plan.secure:
         print(f"  --secure: mutual TLS and access control (policy in {out}/acl.json)")
-    print(summary_table(doc))
+    if "fleet" in doc:  # docs/fleet.md: a row per vehicle and the fleet's line
+        from hil.results.fleet import fleet_summary
+
+        print(fleet_summary(doc))
+    else:
+        print(summary_table(doc))
     print(f"  results in {out}/ (metrics.json, series.csv, figure.png, logs/)")
     if args.record:
         print(f"  every message in {args.record}")

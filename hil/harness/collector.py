@@ -14,6 +14,7 @@ from typing import Any
 from hil.harness.run_record import RECORDED
 from hil.trust.guard import HarnessGuard
 from shared.bus import Bus
+from shared.names import SHARED_TOPICS
 from shared.protocol import TOPICS, TOPICS_BY_ID, AuvState, DecodeError, Done, decode
 
 
@@ -35,10 +36,12 @@ class Collector:
         self.taken = 0
         """Messages taken in, refused ones included (hil bench: messages per tick)."""
 
-    def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
-        """Take in every recorded topic of the run on ``bus`` (the router's session)."""
+    def subscribe(self, bus: Bus, prefix: str, vehicle: str, shared_id: str = "") -> None:
+        """Take in every recorded topic of ``vehicle`` on ``bus`` (the router's session): in a
+        fleet the ship's topics under the fleet's ``shared_id`` (docs/fleet.md)."""
         for name in RECORDED:
-            bus.subscribe_direct(TOPICS[name].key(prefix, vehicle), name, self._on_recorded)
+            where = shared_id if shared_id and name in SHARED_TOPICS else vehicle
+            bus.subscribe_direct(TOPICS[name].key(prefix, where), name, self._on_recorded)
 
     def _on_recorded(self, topic: str, payload: bytes) -> None:
         self.taken += 1

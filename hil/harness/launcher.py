@@ -23,6 +23,7 @@ import logging
 import os
 import shutil
 import time
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from hil.harness.collector import Collector
@@ -30,6 +31,7 @@ from hil.harness.dones import DoneBoard
 from hil.harness.lockstep import LockstepClock
 from hil.harness.options import ROS2_OBSERVER, Progress, RunError, RunOptions
 from hil.harness.realtime import run_realtime
+from hil.harness.roster import Roster
 from hil.harness.router import Router
 from hil.harness.run_dir import dump_json, log_tail
 from hil.harness.run_record import RunRecord, attach_partial
@@ -40,7 +42,6 @@ from hil.harness.supervision import Supervision
 from hil.trust.guard import HarnessGuard, count_lies
 from hil.trust.run_keys import RunSecret
 from shared.bus import BusConfig, zenoh_config
-from shared.names import SERVICES
 
 if TYPE_CHECKING:
     from hil.trust.secure import SecureSet
@@ -66,9 +67,15 @@ class Launcher:
         self.opts = opts
         self.progress = Progress(opts.progress)
         self.guard = HarnessGuard()
+        self.roster = run_roster(scenario, opts)
+        if self.roster.is_fleet and opts.external:  # vehicle ids -> their members
+            try:
+                opts = self.opts = replace(opts, external=self.roster.expand(opts.external))
+            except ValueError as exc:
+                raise RunError(f"--external: {exc}") from None
         self.groups = check_groups(scenario, opts, lambda n: n in scenario.faults.services)
         self.secure: SecureSet | None = None
-        self.board = DoneBoard(ros2_observers(opts, scenario.clock))
+        self.board = DoneBoard(ros2_observers(opts, scenario.clock), self.roster)
         self._epoch: float | None = None  # realtime: time.monotonic() of t = 0
         self.clock = LockstepClock(
             scenario,
@@ -79,9 +86,11 @@ class Launcher:
             self.progress,
             self._count_lies,
         )
-        self.collector = Collector(self.guard, self._present_s)
+        # One collector per vehicle (its own topics, and the ship's under the shared id).
+        self.collectors = {v: Collector(self.guard, self._present_s) for v in self.roster.vehicles}
+        self.collector = self.collectors[self.roster.vehicles[0]]
         self.router: Router | None = None
-        self.spawner = Spawner(scenario, opts, self.groups, self._identity)
+        self.spawner = Spawner(scenario, opts, self.groups, self._identity, self.roster)
         self.run_secret: RunSecret | None = None
         self.supervision: Supervision | None = None
 
@@ -99,11 +108,14 @@ class Launcher:
         assert self.router is not None
         session = self.router.bus.session
         statuses: dict[str, dict[str, Any]] = {}
-        for name in SERVICES:
-            for st in query_status(session, self.opts.prefix, self.opts.vehicle, name, 0.5):
-                statuses[name] = st
+        for m in self.roster.members:
+            for st in query_status(session, self.opts.prefix, m.vehicle, m.service, 0.5):
+                statuses[m.name] = st
         refused = self.guard.untrusted_by_topic()
-        arrived = {t: len(p) + refused.get(t, 0) for t, p in self.collector.recorded.items()}
+        arrived = dict(refused)
+        for c in self.collectors.values():  # a fleet's topics per name, over its vehicles
+            for t, p in c.recorded.items():
+                arrived[t] = arrived.get(t, 0) + len(p)
         return count_lies(pending, statuses, arrived)
 
     def _not_alive(self, names: Any) -> list[str]:
@@ -138,12 +150,12 @@ class Launcher:
     def _open_router(self) -> Router:
         cfg = BusConfig(
             prefix=self.opts.prefix,
-            vehicle=self.opts.vehicle,
+            vehicle=self.roster.shared_id,
             mode="router",
             listen=self.opts.listen,
             lease_s=lease_s(self.sc),
         )
-        router = Router(self._identity(cfg, "harness"))
+        router = Router(self._identity(cfg, "harness"), self.roster)
         # The run's MACs (hil/trust/run_keys.py): the harness signs its ticks, proxy dones and
         # control queries, and refuses what no process of the run sent, counted in its guard.
         assert self.run_secret is not None
@@ -151,8 +163,10 @@ class Launcher:
         router.bus.refused = self.guard.refuse
         # Recorded messages and dones are taken in on Zenoh's thread (no thread to wake per
         # message); in lockstep the last done of a tick issues the next one from there.
-        self.collector.subscribe(router.bus, self.opts.prefix, self.opts.vehicle)
-        self.clock.subscribe(router.bus, self.opts.prefix, self.opts.vehicle)
+        shared = self.roster.shared_id if self.roster.is_fleet else ""
+        for v, collector in self.collectors.items():
+            collector.subscribe(router.bus, self.opts.prefix, v, shared)
+        self.clock.subscribe(router.bus, self.opts.prefix, self.roster.shared_id)
         return router
 
     def _join_hint(self) -> str:
@@ -182,7 +196,8 @@ class Launcher:
             {
                 "locator": locator,
                 "prefix": self.opts.prefix,
-                "vehicle": self.opts.vehicle,
+                "vehicle": self.roster.shared_id,
+                **({"vehicles": list(self.roster.vehicles)} if self.roster.is_fleet else {}),
                 "clock": self.sc.clock,
                 "external": list(self.opts.external),
                 "pid": os.getpid(),
@@ -195,8 +210,16 @@ class Launcher:
                 path = self.run_secret.private / f"{name}.key"
                 self.progress(f"{name}'s run key (docs/bringup.md): {path}")
         self.spawner.spawn_all(locator, 0.0)
+        n_procs = len({p.pid for p in self.spawner.procs.values()})
         self.progress(
-            f"started {len(self.spawner.procs)} services ({self.sc.clock} clock) on {locator}"
+            f"started {len(self.spawner.procs)} services in {n_procs} processes "
+            f"({self.sc.clock} clock) on {locator}"
+            + (
+                f"; a fleet of {len(self.roster.vehicles)} vehicles "
+                f"({', '.join(self.roster.vehicles)}) around one ship"
+                if self.roster.is_fleet
+                else ""
+            )
             + "".join(f"; {'+'.join(g)} in one process" for g in self.groups)
             + (
                 f"; waiting for external {', '.join(self.opts.external)}"
@@ -209,8 +232,9 @@ class Launcher:
                 for n in self.opts.ros2_front
             )
         )
+        names = self.roster.names
         router.wait_alive(
-            (*SERVICES, ROS2_OBSERVER) if self.opts.ros2_observer else SERVICES,
+            (*names, ROS2_OBSERVER) if self.opts.ros2_observer else names,
             (*self.opts.external, *self.opts.ros2_front),  # a ROS node comes when it comes
             self.opts.startup_timeout_s,
             self.opts.wait_external_s,
@@ -224,6 +248,7 @@ class Launcher:
             self.opts.vehicle,
             self.spawner.procs,
             lambda: supervision.raise_if_dead("while starting"),
+            roster=self.roster,
         )
 
     def _clock(self, router: Router, supervision: Supervision) -> int:
@@ -237,12 +262,34 @@ class Launcher:
     def _settle(self, router: Router) -> None:
         """Let the last messages arrive (everything the last dones count, at most 2 s)."""
         end = time.monotonic() + 2.0
-        while time.monotonic() < end and not self.collector.complete(self.board.dones.values()):
+        while time.monotonic() < end and not self._complete():
             router.drain(0.02)
         if self.sc.clock == "realtime":
             end = time.monotonic() + 0.2
             while time.monotonic() < end:
                 router.drain(0.02)
+
+    def _complete(self) -> bool:
+        """Every recorded message the last dones count has arrived, for every vehicle."""
+        board = self.board
+        for v, collector in self.collectors.items():
+            names = [m.name for m in self.roster.of_vehicle(v)] + list(board.observers)
+            if not collector.complete(board.dones[n] for n in names):
+                return False
+        return True
+
+    def _messages(self) -> tuple[dict[str, list[Any]], dict[str, dict[str, list[Any]]], int]:
+        """The decoded records: one vehicle's (``messages``), or each fleet vehicle's, and
+        how many did not decode."""
+        if not self.roster.is_fleet:
+            messages, bad = self.collector.messages()
+            return messages, {}, bad
+        per: dict[str, dict[str, list[Any]]] = {}
+        bad = 0
+        for v, collector in self.collectors.items():
+            per[v], n_bad = collector.messages()
+            bad += n_bad
+        return {}, per, bad
 
     def run(self) -> RunRecord:
         """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
@@ -270,7 +317,9 @@ class Launcher:
             ticks = self._clock(router, supervision)
             wall = time.monotonic() - t_run0
             self._settle(router)
-            statuses = collect_status(router.bus.session, self.opts.prefix, self.opts.vehicle)
+            statuses = collect_status(
+                router.bus.session, self.opts.prefix, self.opts.vehicle, self.roster
+            )
             if self.opts.before_stop is not None:
                 self.opts.before_stop()
             while router.drain(0.0) is not None:
@@ -293,9 +342,10 @@ class Launcher:
                     log.warning("closing the router session failed: %s", exc)
             if self.secure is not None:
                 self.secure.close()  # an ephemeral set's private keys end with the run
-        messages, bad = self.collector.messages()
+        messages, per_vehicle, bad = self._messages()
         return RunRecord(
             messages=messages,
+            vehicle_messages=per_vehicle,
             statuses=statuses,
             pids=pids,
             wall_s=wall,
@@ -309,7 +359,7 @@ class Launcher:
             service_events=list(supervision.supervisor.events),
             retired_statuses=supervision.retired,
             harness_messages={
-                "recorded_in": self.collector.taken,
+                "recorded_in": sum(c.taken for c in self.collectors.values()),
                 "dones_in": self.clock.dones_taken,
                 "ticks_out": ticks if self.sc.clock == "lockstep" else 0,
                 "ticks_resent": self.clock.resends,
@@ -324,7 +374,9 @@ class Launcher:
         router = self.router
         if router is not None:
             try:
-                statuses = collect_status(router.bus.session, self.opts.prefix, self.opts.vehicle)
+                statuses = collect_status(
+                    router.bus.session, self.opts.prefix, self.opts.vehicle, self.roster
+                )
             except Exception as exc:  # the counts are a courtesy: never mask the run's error
                 log.warning("could not ask the services' last status: %s", exc)
         sup = self.supervision
@@ -344,6 +396,23 @@ class Launcher:
             service_events=list(sup.supervisor.events) if sup is not None else [],
             retired_statuses=sup.retired if sup is not None else {},
         )
+
+
+def run_roster(sc: Scenario, opts: RunOptions) -> Roster:
+    """The run's members (hil/harness/roster.py): a fleet's when the scenario has two or more
+    vehicles, else the seven services of ``opts.vehicle``. What a fleet cannot do yet is
+    refused here, by name."""
+    if not sc.is_fleet:
+        return Roster.single(opts.vehicle)
+    refused = [
+        (opts.external and opts.groups, "--external with --group"),
+        (opts.ros2, "--ros2"),
+        (opts.secure, "--secure (the access policy is written for one vehicle's keys)"),
+    ]
+    for given, what in refused:
+        if given:
+            raise RunError(f"{what} is not supported in a fleet run yet (docs/fleet.md)")
+    return Roster(sc.fleet.shared_id, sc.vehicle_ids)
 
 
 def run_scenario(scenario: Scenario, opts: RunOptions) -> RunRecord:

@@ -113,9 +113,14 @@ class LockstepClock:
         """Ticks published again (:data:`TICK_RESEND_S`)."""
 
     def subscribe(self, bus: Bus, prefix: str, vehicle: str) -> None:
-        """Take in every service's dones on ``bus`` (the router's session)."""
-        for s in self.board.participants:
-            bus.subscribe_direct(done_key(prefix, vehicle, s), s, self._on_done)
+        """Take in every participant's dones on ``bus`` (the router's session): a member's
+        under its own key chunk (a fleet's, hil/harness/roster.py), an observer's under
+        ``vehicle``'s."""
+        board = self.board
+        for s in board.participants:
+            where = vehicle if s in board.observers else board.roster.member(s).vehicle
+            service = board.service_of(s)
+            bus.subscribe_direct(done_key(prefix, where, service), s, self._on_done)
 
     def present_s(self) -> float:
         """The run's present: t of the tick after the one issued."""
@@ -134,7 +139,7 @@ class LockstepClock:
             self.dones_taken += 1
             prev = board.dones[who]
             bound = max(self.k_issued, self._k_next)
-            code = self.guard.done(who, d, prev, bound, self.sc.dt_s)
+            code = self.guard.done(board.service_of(who), d, prev, bound, self.sc.dt_s)
             if code:
                 self.guard.refuse(f"done/{who}", code)
             if code is None:

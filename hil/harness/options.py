@@ -49,6 +49,9 @@ class RunOptions:
     # the project's own (only "controller").
     ros2: bool = False
     ros2_front: tuple[str, ...] = ()
+    # A fleet run (docs/fleet.md): its vehicles' ids; ``vehicle`` is then the fleet's shared
+    # id (the ship's and the tick's key chunk). Empty: one vehicle.
+    fleet: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         bad = [n for n in self.ros2_front if n not in ROS2_FRONTS]
@@ -79,10 +82,27 @@ def parse_external(text: str | None) -> tuple[str, ...]:
     names = tuple(n.strip() for n in text.split(","))
     if not all(names):
         raise ValueError(f"{text!r} has an empty service name; one of {', '.join(SERVICES)}")
-    unknown = [n for n in names if n not in SERVICES]
+    # In a fleet (docs/fleet.md) also ``service@vehicle`` or a vehicle id (all its services):
+    # checked against the scenario's vehicles when the run starts (Roster.expand).
+    unknown = [n for n in names if n not in SERVICES and not _fleet_ref(n)]
     if unknown:
-        raise ValueError(f"unknown service {', '.join(unknown)}; one of {', '.join(SERVICES)}")
+        raise ValueError(
+            f"unknown service {', '.join(unknown)}; one of {', '.join(SERVICES)} (in a fleet "
+            "also SERVICE@VEHICLE, or a vehicle id for all of its services)"
+        )
     return names
+
+
+def _fleet_ref(name: str) -> bool:
+    """``plant@auv2`` or a bare vehicle id like ``auv2``: a fleet member reference."""
+    service, sep, vehicle = name.partition("@")
+    if sep:
+        return service in SERVICES and _is_id(vehicle)
+    return _is_id(name)
+
+
+def _is_id(text: str) -> bool:
+    return bool(text) and all(c.isalnum() or c in "_-" for c in text)
 
 
 class Progress:

@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from hil.harness.options import Progress, RunError
+from hil.harness.roster import Roster
 from shared.bus import Bus, BusConfig, session_locators
 from shared.protocol import alive_key, run_key
 
@@ -34,8 +35,11 @@ class Router:
         The session (mode ``router``), with the harness identity when the run is secure.
     """
 
-    def __init__(self, cfg: BusConfig) -> None:
+    def __init__(self, cfg: BusConfig, roster: Roster | None = None) -> None:
         self.prefix, self.vehicle = cfg.prefix, cfg.vehicle
+        # A fleet's members live under several key chunks (hil/harness/roster.py): their
+        # tokens are watched under every chunk and named as members (``plant@auv2``).
+        self.roster = roster if roster is not None and roster.is_fleet else None
         try:
             self.bus = Bus(cfg, "harness")
         except zenoh.ZError as exc:  # e.g. --listen on an address in use or not this host's
@@ -57,8 +61,9 @@ class Router:
         self.alive: set[str] = set()
         self.alive_lock = threading.Lock()
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        watched = alive_key(self.prefix, "*" if self.roster else self.vehicle, "*")
         self._alive_sub: Any = self.bus.session.liveliness().declare_subscriber(
-            alive_key(self.prefix, self.vehicle, "*"), self._on_alive, history=True
+            watched, self._on_alive, history=True
         )
         # Held while the run is on; devices stop on its going (docs/protocol.md, "End of the
         # run"). It also goes when this process dies: a device never outlives its harness.
@@ -73,7 +78,10 @@ class Router:
             token.undeclare()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        parts = str(sample.key_expr).split("/")
+        name = parts[-1]
+        if self.roster is not None and len(parts) >= 4:
+            name = self.roster.name_of(parts[-3], name)
         with self.alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(name)
@@ -136,7 +144,7 @@ class Router:
             waited = now - t_start
             ext_missing = [m for m in missing if m in external]
             own_missing = [m for m in missing if m not in external]
-            keys = ", ".join(alive_key(self.prefix, self.vehicle, m) for m in ext_missing)
+            keys = ", ".join(self._alive_key(m) for m in ext_missing)
             if now - t_report >= 3.0:
                 parts = []
                 if ext_missing:
@@ -159,6 +167,12 @@ class Router:
                     f"{', '.join(ext_missing)}: nothing announced itself on {keys}"
                 )
             time.sleep(0.02)
+
+    def _alive_key(self, name: str) -> str:
+        if self.roster is None:
+            return alive_key(self.prefix, self.vehicle, name)
+        m = self.roster.member(name)
+        return alive_key(self.prefix, m.vehicle, m.service)
 
     def close(self) -> None:
         self.bus.close()

@@ -41,6 +41,10 @@ class RunRecord:
     retired_statuses: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     # What the launcher's own session took in and sent: recorded messages, dones, ticks.
     harness_messages: dict[str, int] = field(default_factory=dict)
+    # A fleet (docs/fleet.md): each vehicle's recorded messages (its own topics and the
+    # shared ship's), in place of ``messages``; statuses are then keyed by member name
+    # (``plant@auv2``, hil/harness/roster.py). Empty for a one-vehicle run.
+    vehicle_messages: dict[str, dict[str, list[Any]]] = field(default_factory=dict)
 
 
 def attach_partial(exc: BaseException, rec: RunRecord) -> None:

@@ -9,7 +9,7 @@ The built-in scenarios are the YAML files in ``hil/scenarios/`` (data, no code);
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -20,12 +20,13 @@ from services.controller.service import ControllerConfig
 from services.localizer.service import LocalizerServiceConfig
 from services.modem.offload import OffloadConfig
 from services.modem.service import ModemConfig
+from services.modem.slots import MediumSlots
 from services.plant.service import PlantConfig
 from services.ship.service import ShipConfig
 from services.ship_modem.service import ShipModemConfig
 from shared.config import ConfigError, from_mapping, load_yaml, require
 from shared.faults import FaultSpec
-from shared.names import SERVICES
+from shared.names import SERVICES, SHARED_SERVICES
 
 
 @dataclass(frozen=True)
@@ -49,12 +50,16 @@ def normalize_groups(groups: Sequence[Sequence[str]]) -> tuple[tuple[str, ...], 
     out: list[tuple[str, ...]] = []
     seen: set[str] = set()
     for g in groups:
-        names = list(SERVICES) if list(g) == ["all"] else [n.strip() for n in g if n.strip()]
+        names = [n.strip() for n in g if n.strip()]
+        if names == ["all"]:
+            names = list(SERVICES)
+        elif names == ["vehicle"]:  # one vehicle's own services; the shared ship apart
+            names = [n for n in SERVICES if n not in SHARED_SERVICES]
         unknown = [n for n in names if n not in SERVICES]
         if unknown:
             raise ValueError(
                 f"unknown service {', '.join(unknown)} in a group; one of {', '.join(SERVICES)}"
-                " (or all)"
+                " (or all, or vehicle)"
             )
         twice = sorted(seen.intersection(names)) + sorted({n for n in names if names.count(n) > 1})
         if twice:
@@ -83,6 +88,54 @@ class ProcessesConfig:
             require(False, "groups", str(exc))
 
 
+VEHICLE_SECTIONS = ("plant", "acquisition", "localizer", "controller", "modem", "offload", "faults")
+"""The sections a fleet's vehicle entry may set (docs/fleet.md): merged key by key over the
+scenario's top-level sections of the same name."""
+
+_ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a fleet: its id (a key chunk) and its own sections, complete (the
+    loader merges each entry over the scenario's top-level sections)."""
+
+    id: str = "auv1"
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    localizer: LocalizerServiceConfig = field(default_factory=LocalizerServiceConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    modem: ModemConfig = field(default_factory=ModemConfig)
+    offload: OffloadConfig = field(default_factory=OffloadConfig)
+    faults: FaultSpec = field(default_factory=FaultSpec)
+
+    def __post_init__(self) -> None:
+        require(
+            bool(self.id) and set(self.id) <= _ID_CHARS,
+            "id",
+            f"{self.id!r}: letters, digits, _ and - only (it is a key chunk and a file name)",
+        )
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """How a fleet shares the ship (docs/fleet.md): the shared id of the ship's and the
+    clock's keys, the optical receiver's time slots and the separation the metrics judge by."""
+
+    shared_id: str = "fleet"
+    optical_slot_s: float = 0.5
+    separation_limit_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(
+            bool(self.shared_id) and set(self.shared_id) <= _ID_CHARS,
+            "shared_id",
+            "letters, digits, _ and - only",
+        )
+        require(self.optical_slot_s > 0, "optical_slot_s", "must be > 0 s")
+        require(self.separation_limit_m >= 0, "separation_limit_m", "must be >= 0 m")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything one run needs; see ``hil/scenarios/*.yaml`` for annotated examples."""
@@ -106,8 +159,13 @@ class Scenario:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     faults: FaultSpec = field(default_factory=FaultSpec)  # docs/faults.md
     processes: ProcessesConfig = field(default_factory=ProcessesConfig)
+    # A fleet (docs/fleet.md): two or more vehicles around the one ship; empty: one vehicle,
+    # configured by the sections above. One entry: a one-vehicle run under that entry's id.
+    vehicles: tuple[VehicleSpec, ...] = ()
+    fleet: FleetConfig = field(default_factory=FleetConfig)
 
     def __post_init__(self) -> None:
+        self._check_fleet()
         require(0 < self.duration_s <= 86400, "duration_s", "must be in (0, 86400] s")
         require(self.seed >= 0, "seed", "must be >= 0")
         require(abs(self.dt_s - 0.05) < 1e-12 or self.dt_s > 0, "dt_s", "must be > 0")
@@ -128,6 +186,80 @@ class Scenario:
             self.modem.offload == OffloadConfig(),
             "modem.offload",
             "set the offload in the scenario's top-level `offload` section",
+        )
+
+    def _check_fleet(self) -> None:
+        ids = [v.id for v in self.vehicles]
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        require(not twice, "vehicles", f"vehicle id {', '.join(twice)} given more than once")
+        if len(ids) < 2:
+            return
+        require(
+            self.fleet.shared_id not in ids,
+            "fleet.shared_id",
+            f"{self.fleet.shared_id!r} is also a vehicle id: the ship's keys need their own",
+        )
+        require(
+            not self.faults.services,
+            "faults.services",
+            "service faults (kill/restart) are not supported in a fleet yet (docs/fleet.md)",
+        )
+        require(
+            not self.processes.groups,
+            "processes.groups",
+            "a fleet's process layout is given on the command line (hil run --group vehicle"
+            " or --group all)",
+        )
+        for v in self.vehicles:
+            require(
+                not v.faults.services,
+                f"vehicles.{v.id}.faults.services",
+                "service faults (kill/restart) are not supported in a fleet yet (docs/fleet.md)",
+            )
+            ch = v.acquisition.channel
+            require(
+                abs(ch.n_samples / ch.fs_hz - self.dt_s) < 1e-9,
+                f"vehicles.{v.id}.acquisition.channel",
+                "one buffer (n_samples / fs_hz) must last one control period (dt_s)",
+            )
+            require(
+                v.modem.offload == OffloadConfig(),
+                f"vehicles.{v.id}.modem.offload",
+                "set the offload in the vehicle's `offload` section",
+            )
+
+    @property
+    def is_fleet(self) -> bool:
+        """Two or more vehicles (docs/fleet.md)."""
+        return len(self.vehicles) >= 2
+
+    @property
+    def vehicle_ids(self) -> tuple[str, ...]:
+        """The fleet's vehicle ids, in the scenario's order (empty for one vehicle)."""
+        return tuple(v.id for v in self.vehicles) if self.is_fleet else ()
+
+    def for_vehicle(self, vehicle: str) -> Scenario:
+        """The one-vehicle scenario of fleet member ``vehicle``: its own sections, the
+        scenario's faults with the vehicle's on top (a vehicle's entry wins per topic),
+        the rest shared."""
+        spec = next((v for v in self.vehicles if v.id == vehicle), None)
+        if spec is None:
+            raise KeyError(f"no vehicle {vehicle!r} in scenario {self.name!r}")
+        faults = replace(
+            self.faults,
+            topics={**self.faults.topics, **spec.faults.topics},
+            rules=(*self.faults.rules, *spec.faults.rules),
+        )
+        return replace(
+            self,
+            plant=spec.plant,
+            acquisition=spec.acquisition,
+            localizer=spec.localizer,
+            controller=spec.controller,
+            modem=spec.modem,
+            offload=spec.offload,
+            faults=faults,
+            vehicles=(),
         )
 
     @property
@@ -153,8 +285,30 @@ def service_config(sc: Scenario, name: str, journal_dir: Path | None = None) -> 
     return ShipModemConfig(offload=off)
 
 
+def member_config(sc: Scenario, service: str, vehicle: str, journal_dir: Path | None) -> Any:
+    """The config of ``service`` of fleet member ``vehicle`` (the ship's for the shared ship):
+    the vehicle's sections, its own offload journal folder ``journal_dir/VEHICLE``, and for
+    the two modems its place in the shared media's slots (docs/fleet.md). In a one-vehicle
+    scenario, :func:`service_config`."""
+    if not sc.is_fleet:
+        return service_config(sc, service, journal_dir)
+    if service in SHARED_SERVICES:
+        return getattr(sc, service)
+    cfg = service_config(
+        sc.for_vehicle(vehicle), service, None if journal_dir is None else journal_dir / vehicle
+    )
+    if service in ("modem", "ship_modem"):
+        ids = sc.vehicle_ids
+        slots = MediumSlots(
+            count=len(ids), index=ids.index(vehicle), optical_slot_s=sc.fleet.optical_slot_s
+        )
+        cfg = replace(cfg, slots=slots)
+    return cfg
+
+
 BUILTIN = (
     "nominal",
+    "fleet4",
     "disturbance",
     "offload",
     "faults_drop",
@@ -185,8 +339,65 @@ def load_scenario(ref: str) -> Scenario:
                 ref, "", f"no such file, and not a built-in scenario ({', '.join(BUILTIN)})"
             )
         path = builtin_path(ref)
-    data = load_yaml(path)
+    data = merge_vehicles(load_yaml(path), str(path))
     return from_mapping(Scenario, data, where=str(path))
+
+
+def _merged(base: Any, over: Any) -> Any:
+    """``over`` merged key by key over ``base`` (mappings recursively, anything else replaced)."""
+    if isinstance(base, Mapping) and isinstance(over, Mapping):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _merged(base[k], v) if k in base else v
+        return out
+    return over
+
+
+def merge_vehicles(data: Mapping[str, Any], where: str) -> Mapping[str, Any]:
+    """A scenario mapping with each ``vehicles`` entry completed from the top-level sections
+    (:data:`VEHICLE_SECTIONS`, the entry's keys winning); a one-entry list is folded into
+    the top level (a one-vehicle run under that id). Entries must be mappings with an ``id``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the entry and the reason.
+    """
+    entries = data.get("vehicles")
+    if entries is None:
+        return data
+    if not isinstance(entries, list | tuple) or not entries:
+        raise ConfigError(where, "vehicles", "must be a non-empty list of vehicle entries")
+    merged = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, Mapping) or not isinstance(entry.get("id"), str):
+            raise ConfigError(where, f"vehicles[{i}]", "must be a mapping with an `id`")
+        unknown = sorted(set(entry) - {"id", *VEHICLE_SECTIONS})
+        if unknown:
+            raise ConfigError(
+                where,
+                f"vehicles[{i}].{unknown[0]}",
+                f"not a vehicle section; one of id, {', '.join(VEHICLE_SECTIONS)}",
+            )
+        # Top-level faults stay the scenario's (they apply to every vehicle and the ship):
+        # an entry's faults are its own only (Scenario.for_vehicle adds them up).
+        full = {"id": entry["id"]}
+        for sec in VEHICLE_SECTIONS:
+            base = {} if sec == "faults" else (data.get(sec) or {})
+            full[sec] = _merged(base, entry.get(sec) or {})
+        merged.append(full)
+    out = dict(data)
+    if len(merged) == 1:
+        only = merged[0]
+        for sec in VEHICLE_SECTIONS:
+            if sec == "faults":
+                out[sec] = _merged(data.get("faults") or {}, only["faults"])
+            else:
+                out[sec] = only[sec]
+        out["vehicles"] = [only]
+        return out
+    out["vehicles"] = merged
+    return out
 
 
 def apply_cli(
@@ -200,6 +411,9 @@ def apply_cli(
     changes: dict[str, Any] = {}
     if controller is not None:
         changes["controller"] = replace(sc.controller, law=controller)
+        changes["vehicles"] = tuple(
+            replace(v, controller=replace(v.controller, law=controller)) for v in sc.vehicles
+        )
     if clock is not None:
         changes["clock"] = clock
     if seed is not None:

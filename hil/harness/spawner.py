@@ -21,11 +21,12 @@ from pathlib import Path
 from typing import Any
 
 from hil.harness.options import ROS2_OBSERVER, RunError, RunOptions
+from hil.harness.roster import Roster
 from hil.harness.run_dir import log_tail
-from hil.harness.scenario import Scenario, normalize_groups, service_config
+from hil.harness.scenario import Scenario, member_config, normalize_groups, service_config
 from shared.bus import BusConfig
 from shared.config import to_mapping
-from shared.names import SERVICES
+from shared.names import SERVICES, SHARED_SERVICES
 from shared.protocol import AuvState
 from shared.runtime import RuntimeConfig, write_service_config
 
@@ -93,6 +94,40 @@ def check_groups(
     return groups
 
 
+def member_groups(
+    groups: tuple[tuple[str, ...], ...], roster: Roster
+) -> tuple[tuple[str, ...], ...]:
+    """The process groups of a run as member names (hil/harness/roster.py). One vehicle: the
+    service names themselves. A fleet: a group of every service is the whole fleet in one
+    process; any other group is made once for each vehicle, with the shared ship (when it is
+    in the group) in the first vehicle's."""
+    if not roster.is_fleet:
+        return groups
+    out: list[tuple[str, ...]] = []
+    for g in groups:
+        if set(g) == set(SERVICES):
+            out.append(roster.names)
+            continue
+        for i, v in enumerate(roster.vehicles):
+            names = [roster.name_of(v, s) for s in g if s not in SHARED_SERVICES]
+            if i == 0:
+                names = [s for s in g if s in SHARED_SERVICES] + names
+            if len(names) > 1:
+                out.append(tuple(names))
+    return tuple(out)
+
+
+def group_label(group: tuple[str, ...], roster: Roster) -> str:
+    """A group's name in its log file: ``a+b`` of its members, ``all`` for a whole fleet,
+    the vehicle's id for all of one vehicle's services."""
+    if roster.is_fleet and set(group) == set(roster.names):
+        return "all"
+    vehicles = {roster.member(n).vehicle for n in group}
+    if roster.is_fleet and len(vehicles) == 1 and len(group) > 3:
+        return vehicles.pop()
+    return "+".join(group)
+
+
 def lease_s(sc: Scenario) -> float:
     """The Zenoh link lease of the run's sessions: as long as the lockstep stall limit, so
     that a service that is only slow keeps its links (and what is queued for it)."""
@@ -119,10 +154,12 @@ class Spawner:
         opts: RunOptions,
         groups: tuple[tuple[str, ...], ...],
         identity: Callable[[BusConfig, str], BusConfig] | None = None,
+        roster: Roster | None = None,
     ) -> None:
         self.sc = sc
         self.opts = opts
-        self.groups = groups
+        self.roster = roster or Roster.single(opts.vehicle)
+        self.groups = member_groups(groups, self.roster)
         self.identity = identity or (lambda bus, _name: bus)
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.locator = ""
@@ -136,18 +173,35 @@ class Spawner:
         connect to each other directly, so data goes one hop. (As clients every message went
         through the router: twice the latency, and ~130 us of the launcher's CPU per message
         forwarded; docs/performance.md.) Each listens on a free loopback port."""
+        roster = self.roster
+        member = roster.member(name) if name in roster.names else None
         bus = BusConfig(
             prefix=self.opts.prefix,
-            vehicle=self.opts.vehicle,
+            vehicle=self.opts.vehicle if member is None else member.vehicle,
             mode="peer",
             connect=(self.locator,),
             listen=("tcp/127.0.0.1:0",),
             lease_s=lease_s(self.sc),
+            fleet=roster.shared_id if roster.is_fleet else "",
         )
         return self.identity(bus, name)
 
     def service_config(self, name: str) -> Any:
-        return service_config(self.sc, name, (self.opts.out_dir / "offload").resolve())
+        journal = (self.opts.out_dir / "offload").resolve()
+        if not self.roster.is_fleet:
+            return service_config(self.sc, name, journal)
+        m = self.roster.member(name)
+        return member_config(self.sc, m.service, m.vehicle, journal)
+
+    def faults_of(self, name: str) -> Any:
+        """The fault section ``name`` applies: a fleet vehicle's own on top of the
+        scenario's (docs/fleet.md), the scenario's for the shared ship and one vehicle."""
+        if not self.roster.is_fleet or name not in self.roster.names:
+            return self.sc.faults
+        m = self.roster.member(name)
+        if m.service in SHARED_SERVICES:
+            return self.sc.faults
+        return self.sc.for_vehicle(m.vehicle).faults
 
     def restart_config(self, name: str, last_pose: AuvState | None) -> Any:
         """The config of a restarted service: the plant resumes from ``last_pose``, the last
@@ -160,7 +214,7 @@ class Spawner:
 
     def _write_config(self, path: Path, name: str, service: Any, runtime: RuntimeConfig) -> None:
         bus = self.service_bus(name)
-        write_service_config(path, service, bus, runtime, to_mapping(self.sc.faults))
+        write_service_config(path, service, bus, runtime, to_mapping(self.faults_of(name)))
 
     # -- processes ----------------------------------------------------------------------------
     def _popen(self, args: Sequence[str], log_path: Path, mode: str) -> subprocess.Popen[bytes]:
@@ -184,7 +238,8 @@ class Spawner:
         log_dir = self.opts.out_dir / "logs"
         cfg_dir.mkdir(parents=True, exist_ok=True)
         log_dir.mkdir(parents=True, exist_ok=True)
-        for name in SERVICES:
+        for m in self.roster.members:
+            name = m.name
             runtime = RuntimeConfig(
                 clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
             )
@@ -196,7 +251,7 @@ class Spawner:
                 self._spawn_ros2(name, ["--front", name], cfg_dir, log_dir, epoch)
                 continue
             self.procs[name] = self._popen(
-                [f"services.{name}", "--config", str(path)], log_dir / f"{name}.log", "wb"
+                [f"services.{m.service}", "--config", str(path)], log_dir / f"{name}.log", "wb"
             )
         for group in self.groups:
             self._spawn_group(group, cfg_dir, log_dir)
@@ -224,7 +279,7 @@ class Spawner:
         """One process for the services of ``group`` (shared/group.py), from the config files
         written for each; its log is logs/group-A+B.log, linked from each member's log name.
         (Not under --secure: :func:`check_groups` refuses that combination.)"""
-        label = "+".join(group)
+        label = group_label(group, self.roster)
         log_path = log_dir / f"group-{label}.log"
         for name in group:
             link = log_dir / f"{name}.log"

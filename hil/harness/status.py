@@ -24,8 +24,8 @@ from typing import Any
 
 import zenoh
 
+from hil.harness.roster import Member, Roster
 from shared.bus import query_json
-from shared.names import SERVICES
 from shared.protocol import status_key
 
 log = logging.getLogger(__name__)
@@ -347,13 +347,21 @@ def query_status(
     return [check_status(name, r)[0] for r in query_json(session, key, timeout_s)]
 
 
-def collect_status(session: zenoh.Session, prefix: str, vehicle: str) -> dict[str, dict[str, Any]]:
-    """The last status answer of each service (those that answer within 2 s), checked: each
-    one a :class:`CheckedStatus` that carries its refusals to metrics.json."""
+def _members(vehicle: str, roster: Roster | None) -> list[Member]:
+    """The run's members: ``roster``'s, else the seven services of ``vehicle``."""
+    return list((roster or Roster.single(vehicle)).members)
+
+
+def collect_status(
+    session: zenoh.Session, prefix: str, vehicle: str, roster: Roster | None = None
+) -> dict[str, dict[str, Any]]:
+    """The last status answer of each member (those that answer within 2 s), checked: each
+    one a :class:`CheckedStatus` that carries its refusals to metrics.json. Keyed by member
+    name (a fleet's ``plant@auv2``, hil/harness/roster.py)."""
     out: dict[str, dict[str, Any]] = {}
-    for name in SERVICES:
-        for reply in query_status(session, prefix, vehicle, name, 2.0):
-            out[name] = reply
+    for m in _members(vehicle, roster):
+        for reply in query_status(session, prefix, m.vehicle, m.service, 2.0):
+            out[m.name] = reply
     for name, st in out.items():
         refused = st.refusals if isinstance(st, CheckedStatus) else ()
         if refused:
@@ -371,6 +379,7 @@ def wait_mesh(
     spawned: Iterable[str],
     raise_if_dead: Callable[[], None],
     timeout_s: float = 5.0,
+    roster: Roster | None = None,
 ) -> None:
     """Wait until every spawned service has a direct link to every other one.
 
@@ -380,13 +389,14 @@ def wait_mesh(
     delivers everything) with a warning. ``raise_if_dead`` names a service that exits now,
     with its last log lines.
     """
-    names = [n for n in SERVICES if n in set(spawned)]
+    members = [m for m in _members(vehicle, roster) if m.name in set(spawned)]
+    names = [m.name for m in members]
     deadline = time.monotonic() + timeout_s
     while True:
         st: dict[str, dict[str, Any]] = {}
-        for name in names:
-            for reply in query_status(session, prefix, vehicle, name, 1.0):
-                st[name] = reply
+        for m in members:
+            for reply in query_status(session, prefix, m.vehicle, m.service, 1.0):
+                st[m.name] = reply
         raise_if_dead()
         zids = {n: s.get("zid") for n, s in st.items()}
         if len(zids) == len(names) and all(

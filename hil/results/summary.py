@@ -5,15 +5,17 @@ from __future__ import annotations
 from typing import Any
 
 
+def fmt(v: Any, unit: str = "") -> str:
+    """A summary's value: ``-`` for None, 4 significant digits for a float."""
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}{unit}"
+    return f"{v}{unit}"
+
+
 def summary_table(doc: dict[str, Any]) -> str:
     """Human-readable end-of-run summary."""
-
-    def fmt(v: Any, unit: str = "") -> str:
-        if v is None:
-            return "-"
-        if isinstance(v, float):
-            return f"{v:.4g}{unit}"
-        return f"{v}{unit}"
 
     rows = [
         ("controller / clock / seed", f"{doc['controller']} / {doc['clock']} / {doc['seed']}"),

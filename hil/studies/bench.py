@@ -71,6 +71,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -515,6 +516,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
         _measure_realtime(doc, law, realtime_s, out_dir, progress)
     _measure_layouts(doc, lockstep_s, realtime_s, out_dir, progress)
     _measure_sweep(doc, 3.0 if quick else 30.0, (1,) if quick else (1, 2), out_dir, progress)
+    _measure_fleet(doc, 5.0 if quick else 30.0, out_dir, progress)
     doc["machine"]["loadavg_end"] = list(os.getloadavg())
     doc["bench_machine_loop_ns_end"] = machine_loop_ns()
     return doc
@@ -715,6 +717,22 @@ def _measure_layouts(
     doc["e2e_all_over_bare"] = _ratio(layouts["all"]["e2e_ms_p50"], bare)
 
 
+def _measure_fleet(doc: dict[str, Any], duration_s: float, out_dir: Path, progress: bool) -> None:
+    """Lockstep wall time of ``fleet4`` (4 vehicles, 25 services) over its first vehicle run
+    alone (7 services), both in one process (``--group all``), one after the other in this
+    bench (docs/fleet.md): ``fleet_wall_ratio_4_over_1``, 4 when the cost grows as the
+    work does."""
+    fleet = replace(load_scenario("fleet4"), duration_s=duration_s)
+    one = replace(fleet.for_vehicle("auv1"), name="fleet4-auv1")
+    walls: dict[str, float] = {}
+    for label, sc in (("1", one), ("4", fleet)):
+        _progress(progress, f"lockstep fleet4, {label} vehicle(s), {duration_s:g} s, --group all")
+        rec, _ = _run(sc, out_dir / f"fleet-{label}", groups=(SERVICES,))
+        walls[label] = rec.wall_s
+    doc["fleet"] = {"duration_s": duration_s, "wall_1_s": walls["1"], "wall_4_s": walls["4"]}
+    doc["fleet_wall_ratio_4_over_1"] = _ratio(walls["4"], walls["1"])
+
+
 def _measure_sweep(
     doc: dict[str, Any], duration_s: float, seeds: tuple[int, ...], out_dir: Path, progress: bool
 ) -> None:
@@ -803,6 +821,7 @@ TARGETS: dict[str, tuple[str, Any]] = {
     "e2e_all_over_bare": ("<=", 1.25),
     "sweep_jobs2_speedup": (">=", 1.4),
     "sweep_cluster2_over_jobs2": (">=", 0.9),
+    "fleet_wall_ratio_4_over_1": ("<=", 4.4),
     "e2e_ms_p99": ("<=", 5.0),
     "e2e_ms_p99_mpc": ("<=", 5.0),
     "deadline_miss_frac": ("<=", 0.0),

@@ -82,10 +82,15 @@ def execute(
     )
     if prefix:
         opts = replace(opts, prefix=prefix)
+    if len(sc.vehicles) == 1:  # a one-entry `vehicles:` list: one vehicle, under its id
+        opts = replace(opts, vehicle=sc.vehicles[0].id)
     if listen:
         opts = replace(opts, listen=(*opts.listen, *listen))  # plus the loopback default
     if secure:
         opts = replace(opts, secure=True, keys_dir=keys)
+    if sc.is_fleet:
+        opts = replace(opts, vehicle=sc.fleet.shared_id, fleet=sc.vehicle_ids)
+        return _execute_fleet(sc, opts, record, view_port, shadow)
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
     live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
@@ -109,3 +114,25 @@ def execute(
     return doc
 
 
+def _execute_fleet(
+    sc: Scenario, opts: RunOptions, record: Path | None, view_port: int | None, shadow: bool
+) -> dict[str, Any]:
+    """A fleet run (docs/fleet.md): the launch, then each vehicle's results and the fleet's
+    (hil/results/fleet_document.py)."""
+    from hil.harness.options import RunError
+    from hil.results.fleet_document import write_fleet_results
+
+    refused = [(record, "--record"), (view_port, "--view"), (shadow, "--shadow")]
+    for given, what in refused:
+        if given:
+            raise RunError(f"{what} is not supported in a fleet run yet (docs/fleet.md)")
+    try:
+        rec = run_scenario(sc, opts)
+        doc = write_fleet_results(sc, rec, opts.out_dir, extra={"secure": opts.secure})
+    except BaseException as exc:  # cut short: say so, then go on failing
+        reason = cut_short_reason(exc)
+        dump_json(opts.out_dir / "metrics.json", incomplete_document(sc, reason, None))
+        mark_run_json(opts.out_dir, False, reason)
+        raise
+    mark_run_json(opts.out_dir, doc["complete"], doc["reason"])
+    return doc

@@ -27,6 +27,11 @@ period when the scenario's ``offload`` section is enabled:
    seed), so a 50 MB offload does not mean 50 MB of messages; a file's bytes really cross, and
    verify.
 
+In a fleet sharing the ship's one optical receiver (:mod:`services.modem.slots`), steps 3-5
+happen only in the periods the vehicle owns (the source, storage and acks go on), and the
+default retransmission timeout waits for the vehicle's turn on the shared acoustic return
+(:func:`retransmission_timeout_s`).
+
 Everything is deterministic in lockstep given the scenario seed.
 """
 
@@ -58,6 +63,7 @@ from services.modem.core import (
     choose_line_rate,
     line_rate_grid,
 )
+from services.modem.slots import MediumSlots, acoustic_ack_period_s
 from shared.config import require
 from shared.protocol import (
     FRAME_FLAG_PAYLOAD,
@@ -108,7 +114,8 @@ class OffloadConfig:
         storage, not the window, bounds what is in flight.
     rto_s : float or None
         Retransmission timeout; None: ``ack_interval_s + ack_delay_s + 1 s`` (acoustic) or
-        ``0.5 s`` (optical).
+        ``0.5 s`` (optical). In a fleet the acoustic ack period is longer
+        (:func:`retransmission_timeout_s`).
     return_channel : {"acoustic", "optical"}
         Where acknowledgements go back: the slow acoustic link (an ack every
         ``ack_interval_s``, arriving ``ack_delay_s`` later) or the optical link (every period,
@@ -304,15 +311,45 @@ class Workload:
         return self.file_size if self.cfg.source == "file" else self.cfg.total_bytes
 
 
+def retransmission_timeout_s(cfg: OffloadConfig, slots: MediumSlots) -> float:
+    """The retransmission timeout in use for a vehicle of a fleet, s.
+
+    Parameters
+    ----------
+    cfg : OffloadConfig
+        The offload section (``rto_s``, ``return_channel``, ``ack_interval_s``,
+        ``ack_delay_s``).
+    slots : MediumSlots
+        This vehicle's place in the fleet's slot schedule.
+
+    Returns
+    -------
+    float
+        ``cfg.retransmission_timeout_s`` for one vehicle (``count == 1``) or when ``rto_s`` is
+        set or the return is optical; otherwise ``count * ack_interval_s + ack_delay_s + 1 s``:
+        the acoustic return takes turns (:mod:`services.modem.slots`), so a frame's ack can
+        come up to ``count * ack_interval_s`` after it is sent, plus the acoustic delay.
+    """
+    if slots.count == 1 or cfg.rto_s is not None or cfg.return_channel == "optical":
+        return cfg.retransmission_timeout_s
+    return acoustic_ack_period_s(cfg.ack_interval_s, slots) + cfg.ack_delay_s + 1.0
+
+
 class OffloadSender:
-    """AUV side of the offload, called by the modem service (see the module docstring)."""
+    """AUV side of the offload, called by the modem service (see the module docstring).
+
+    ``slots`` places the vehicle in a fleet (:mod:`services.modem.slots`): it sets the
+    retransmission timeout (:func:`retransmission_timeout_s`); the optical turns themselves
+    come in as ``owned`` in :meth:`step`.
+    """
 
     #: Counters of this layer, kept in the sender's journal beside the ARQ's own.
     COUNTS = ("frames_lost_channel", "frames_through", "acks_received")
 
-    def __init__(self, cfg: OffloadConfig, seed: int) -> None:
+    def __init__(self, cfg: OffloadConfig, seed: int, slots: MediumSlots | None = None) -> None:
         self.cfg = cfg
         self.seed = seed
+        self.slots = slots if slots is not None else MediumSlots()
         read_file = None
         file_size = 0
         if cfg.source == "file":
@@ -327,7 +364,11 @@ class OffloadSender:
         self.workload = Workload(cfg, seed, file_size)
         journal = cfg.journal("modem")
         self.tx = ArqSender(
-            journal, cfg.retransmission_timeout_s, cfg.window_frames, read_file, self.COUNTS
+            journal,
+            retransmission_timeout_s(cfg, self.slots),
+            cfg.window_frames,
+            read_file,
+            self.COUNTS,
         )
         scan = getattr(journal, "scan", None)
         self.journal_notes = [scan.describe()] if scan is not None and scan.describe() else []
@@ -369,18 +410,46 @@ class OffloadSender:
         for _t, ack in due:
             self.tx.on_ack(ack_entries(ack), ack.t_s + self.cfg.time_offset_s)
 
-    def step(self, t_s: float, k: int, dt_s: float, root_gap: float) -> list[tuple[str, Message]]:
+    def step(
+        self, t_s: float, k: int, dt_s: float, root_gap: float, owned: float = 1.0
+    ) -> list[tuple[str, Message]]:
         """One period: returns ``(topic, message)`` pairs to publish (their header time is the
-        run's ``t_s``; what is journaled is on the journals' clock, ``t_s`` + the offset)."""
+        run's ``t_s``; what is journaled is on the journals' clock, ``t_s`` + the offset).
+
+        Parameters
+        ----------
+        t_s : float
+            End of the period, s.
+        k : int
+            Tick number (negative in realtime: derived from ``t_s``).
+        dt_s : float
+            Length of the period, s.
+        root_gap : float
+            ``sqrt(n_s + n_n) - sqrt(n_n)`` at the ship's receiver, sqrt(1/s).
+        owned : float
+            Fraction of the period in which this vehicle owns the ship's optical receiver
+            (:func:`services.modem.slots.owned_fraction`); 1 for a vehicle alone. In a period
+            it does not own at all nothing goes on the optical link (no frames, no
+            manifests) while the source, the storage, the acks and the journal go on as
+            ever; in a part-owned one the frame slots are those of the owned time.
+        """
         t_j = t_s + self.cfg.time_offset_s
         self.workload.advance(self.tx, t_j)
         self._return_channel(t_s, dt_s)
         alive = choose_line_rate(root_gap, self.frame_bits, self.rates_bps)
         self._apply_acks(t_s, alive.line_rate_bps > 0)
+        if owned <= 0.0:  # another vehicle's optical turn at the ship's one receiver
+            self.credit_bits = 0.0  # a frame does not straddle two turns
+            self.tx.note_backlog()
+            self.tx.flush()
+            return []
+        air_s = dt_s if owned >= 1.0 else dt_s * owned  # the owned airtime of this period
         # Light load: the slowest rate that still carries the queue in this period (fewer
         # frame errors, so fewer holes that hold up in-order delivery for an ack round trip).
         # Never more losses than the acks can name (the acoustic return is the bottleneck).
-        demand = self.tx.sendable(t_j) * self.frame_bits / dt_s
+        # In a fleet of n both media take turns: n * ack_interval_s between this vehicle's
+        # acks, 1/n of it on the air, so losses per second on the air stay ranges/interval.
+        demand = self.tx.sendable(t_j) * self.frame_bits / air_s
         ack_every_s = self.cfg.ack_interval_s if self.cfg.return_channel == "acoustic" else dt_s
         choice = choose_line_rate(
             root_gap, self.frame_bits, self.rates_bps, demand_bps=demand,
@@ -392,7 +461,7 @@ class OffloadSender:
             self.credit_bits = 0.0
         else:
             out += self._manifests(t_s)
-            self.credit_bits += choice.line_rate_bps * dt_s
+            self.credit_bits += choice.line_rate_bps * air_s
             n_slots = int(self.credit_bits // self.frame_bits)
             self.credit_bits -= n_slots * self.frame_bits
             frames = self.tx.select(t_j, n_slots)
@@ -517,9 +586,7 @@ def ack_entries(ack: FrameAck) -> list[tuple[int, int, int, list[tuple[int, int]
     return out
 
 
-def ack_message(
-    entries: list[tuple[int, int, int, list[tuple[int, int]]]], t_s: float
-) -> FrameAck:
+def ack_message(entries: list[tuple[int, int, int, list[tuple[int, int]]]], t_s: float) -> FrameAck:
     """A FrameAck from the receiver's :meth:`ArqReceiver.ack`."""
     rows = np.array([(t, n, s, len(r)) for t, n, s, r in entries], np.uint32).reshape(-1, 4)
     ranges = np.array([ab for *_x, r in entries for ab in r], np.uint32).reshape(-1, 2)

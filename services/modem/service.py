@@ -14,6 +14,7 @@ from services.modem.core import (
     root_gap_per_s,
 )
 from services.modem.offload import OffloadConfig, OffloadSender
+from services.modem.slots import MediumSlots, owned_fraction
 from shared.config import require
 from shared.protocol import AuvState, DataChunk, FrameAck, LinkStatus, Message, ShipState
 from shared.runtime import Outputs, RuntimeConfig, Service
@@ -28,12 +29,18 @@ class ModemConfig:
     Data offered on ``modem/tx`` is queued (up to ``queue_limit_bytes``; beyond it a chunk is
     refused and counted, never silently lost) and delivered on ``modem/rx`` while the link is
     up, at the link's bit rate.
+
+    ``slots`` places the vehicle in a fleet sharing the ship's one optical receiver
+    (:mod:`services.modem.slots`, set per vehicle by the harness): with ``count > 1`` the
+    modem transmits only in its own optical turns, so bits, plain data and offload frames
+    accrue only for owned time, while the link budget in ``modem/link`` is unchanged.
     """
 
     optical: OpticalLinkConfig = field(default_factory=OpticalLinkConfig)
     queue_limit_bytes: int = 64 << 20
     # Set from the scenario's top-level `offload` section (hil.harness.scenario.service_config).
     offload: OffloadConfig = field(default_factory=OffloadConfig)
+    slots: MediumSlots = field(default_factory=MediumSlots)
 
     def __post_init__(self) -> None:
         require(self.queue_limit_bytes > 0, "queue_limit_bytes", "must be > 0")
@@ -65,9 +72,11 @@ class ModemService(Service[ModemConfig]):
         self.queue: deque[DataChunk] = deque()
         self.queued_bytes = 0
         self.counts = {"chunks_in": 0, "chunks_out": 0, "chunks_refused": 0}
+        if cfg.slots.count > 1:  # a fleet's turns; one vehicle's status stays as it was
+            self.counts.update(periods_owned=0, periods_quiet=0)
         # The offload's ARQ sender; rebuilt from its journal when this process is a restart.
         self.offload = (
-            OffloadSender(cfg.offload, runtime.seed) if cfg.offload.enabled else None
+            OffloadSender(cfg.offload, runtime.seed, cfg.slots) if cfg.offload.enabled else None
         )
         for note in self.offload.journal_notes if self.offload is not None else ():
             log.warning("modem: send journal: %s", note)
@@ -95,16 +104,27 @@ class ModemService(Service[ModemConfig]):
         link = link_budget((ship.x_m, ship.y_m), (auv.x_m, auv.y_m), auv.depth_m, self.optical)
         dt = 0.0 if self.t_prev_s is None else max(t_s - self.t_prev_s, 0.0)
         self.t_prev_s = t_s
+        period_s = dt or self.runtime.dt_s
+        # One vehicle: the medium is its own, and the code path is exactly the one before
+        # fleets (the behaviour digests pin it); in a fleet, its share of the period.
+        owned = 1.0 if self.cfg.slots.count == 1 else self._owned(t_s, period_s)
         # Bits delivered over the period that ends now, at the rate seen at its end.
         if link.link_up:
-            self.bits += link.bitrate_bps * dt
-            self.credit_bits += link.bitrate_bps * dt
-            self._deliver(t_s)
+            air_s = dt if owned >= 1.0 else dt * owned
+            self.bits += link.bitrate_bps * air_s
+            self.credit_bits += link.bitrate_bps * air_s
+            if owned > 0.0:  # chunks leave only in the vehicle's own turns
+                self._deliver(t_s)
         else:
             self.credit_bits = 0.0
         if self.offload is not None:
             gap = float(root_gap_per_s(link.p_r_w, self.optical))
-            for topic, msg in self.offload.step(t_s, k, dt or self.runtime.dt_s, gap):
+            frames = (
+                self.offload.step(t_s, k, period_s, gap)
+                if self.cfg.slots.count == 1
+                else self.offload.step(t_s, k, period_s, gap, owned=owned)
+            )
+            for topic, msg in frames:
                 self.out.publish(topic, msg)
         self.out.publish(
             "link",
@@ -120,6 +140,14 @@ class ModemService(Service[ModemConfig]):
                 link_up=int(link.link_up),
             ),
         )
+
+    def _owned(self, t_s: float, period_s: float) -> float:
+        """Fraction of the period ``(t_s - period_s, t_s]`` that is this vehicle's optical
+        turn at the ship's receiver; counts the periods it sends in and those it keeps quiet.
+        """
+        owned = owned_fraction(t_s - period_s, t_s, self.cfg.slots)
+        self.counts["periods_owned" if owned > 0.0 else "periods_quiet"] += 1
+        return owned
 
     def _deliver(self, t_s: float) -> None:
         while self.queue and self.queue[0].n_bytes * 8 <= self.credit_bits:
