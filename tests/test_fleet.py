@@ -79,7 +79,7 @@ def test_a_one_entry_list_is_a_one_vehicle_run(tmp_path: Path) -> None:
         ("vehicles: [{id: 'a/b'}, {id: c}]", "vehicles", "letters, digits"),
         ("vehicles: [{id: a, plnt: {}}, {id: c}]", "vehicles[0].plnt", "not a vehicle section"),
         ("vehicles: [{depth_m: 3}]", "vehicles[0]", "with an `id`"),
-        ("vehicles: []", "vehicles", "non-empty list"),
+        ("vehicles: {id: a}", "vehicles", "must be a list"),
         ("faults: {services: {plant: {kill_at_s: [3.0]}}}\nvehicles: [{id: a}, {id: b}]",
          "faults.services", "not supported in a fleet"),
         ("vehicles: [{id: a, faults: {services: {plant: {kill_at_s: [3.0]}}}}, {id: b}]",
@@ -161,8 +161,8 @@ def test_what_a_fleet_cannot_do_yet_is_refused(tmp_path: Path) -> None:
         roster.expand(("controller",))
     with pytest.raises(ValueError, match="'auv9' is not a service of this run"):
         roster.expand(("auv9",))
-    with pytest.raises(RunError, match="--record is not supported in a fleet"):
-        execute(sc, tmp_path / "rec", progress=False, record=tmp_path / "x.mcap")
+    with pytest.raises(RunError, match="--shadow is not supported in a fleet"):
+        execute(sc, tmp_path / "shadow", progress=False, shadow=True, external=("auv2",))
 
 
 # -- real runs --------------------------------------------------------------------------------
@@ -248,3 +248,21 @@ def _mapping(sc: Any) -> Any:
     from shared.config import to_mapping
 
     return to_mapping(sc)
+
+
+# -- sweeps over a fleet ----------------------------------------------------------------------
+def test_a_sweep_sets_every_vehicle_and_reads_the_fleet_block() -> None:
+    from hil.studies.sweep import build_grid, metric_of
+
+    base = load_scenario("fleet4")
+    (p,) = build_grid(base, [("plant.mass_factor", [1.2])], ["mpc"], [3])
+    assert {v.controller.law for v in p.scenario.vehicles} == {"mpc"}
+    assert {v.plant.mass_factor for v in p.scenario.vehicles} == {1.2}
+    # Each keeps its own start and depth; a list index reaches one vehicle.
+    assert [v.plant.depth_m for v in p.scenario.vehicles] == [3.8, 2.3, 5.3, 6.5]
+    (q,) = build_grid(base, [("vehicles.1.plant.depth_m", [2.0])], ["pd"], [1])
+    assert [v.plant.depth_m for v in q.scenario.vehicles] == [3.8, 2.0, 5.3, 6.5]
+    doc = {"fleet": {"goodput_bps": 5.0}, "vehicles": {"auv2": {"t_a_s": 9.1}}, "seed": 1}
+    assert metric_of(doc, "fleet.goodput_bps") == 5.0
+    assert metric_of(doc, "vehicles.auv2.t_a_s") == 9.1
+    assert metric_of(doc, "seed") == 1 and metric_of(doc, "fleet.nothing") is None

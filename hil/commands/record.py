@@ -28,7 +28,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("file", type=Path, help="the .mcap file to write")
     add_target_args(p)
     p.add_argument("--for", dest="for_s", type=float, metavar="S", help="seconds to record")
-    p.add_argument("--keyexpr", help="what to record (default: PREFIX/VEHICLE/**)")
+    p.add_argument(
+        "--keyexpr", help="what to record (default: PREFIX/VEHICLE/**; a fleet run's: PREFIX/**)"
+    )
     p.add_argument(
         "--raw-only",
         action="store_true",
@@ -39,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 def run(args: argparse.Namespace) -> int:
     from hil.harness.join import JoinError, resolve_target
-    from hil.observe.foxglove.live import builder_for_run_dir
+    from hil.observe.foxglove.live import builder_for_run_dir, fleet_of_run_dir
     from hil.observe.recorder import Recorder
 
     try:
@@ -59,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         key_expr=args.keyexpr,
         security=target.security,
         view=view,
+        fleet=fleet_of_run_dir(target.run_dir),  # a fleet run: every vehicle and the ship
     )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -36,7 +36,7 @@ from hil.harness.router import Router
 from hil.harness.run_dir import dump_json, log_tail
 from hil.harness.run_record import RunRecord, attach_partial
 from hil.harness.scenario import Scenario
-from hil.harness.spawner import Spawner, check_groups, lease_s
+from hil.harness.spawner import Spawner, check_groups, group_label, lease_s
 from hil.harness.status import collect_status, query_status, wait_mesh
 from hil.harness.supervision import Supervision
 from hil.trust.guard import HarnessGuard, count_lies
@@ -220,7 +220,9 @@ class Launcher:
                 if self.roster.is_fleet
                 else ""
             )
-            + "".join(f"; {'+'.join(g)} in one process" for g in self.groups)
+            + "".join(
+                f"; {group_label(g, self.roster)} in one process" for g in self.spawner.groups
+            )
             + (
                 f"; waiting for external {', '.join(self.opts.external)}"
                 if self.opts.external

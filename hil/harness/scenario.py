@@ -364,10 +364,10 @@ def merge_vehicles(data: Mapping[str, Any], where: str) -> Mapping[str, Any]:
         Naming the file, the entry and the reason.
     """
     entries = data.get("vehicles")
-    if entries is None:
-        return data
-    if not isinstance(entries, list | tuple) or not entries:
-        raise ConfigError(where, "vehicles", "must be a non-empty list of vehicle entries")
+    if entries is None or (isinstance(entries, list | tuple) and not entries):
+        return data  # none (an empty list is what a one-vehicle scenario.json holds)
+    if not isinstance(entries, list | tuple):
+        raise ConfigError(where, "vehicles", "must be a list of vehicle entries")
     merged = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, Mapping) or not isinstance(entry.get("id"), str):

@@ -16,7 +16,9 @@ as it crossed the network, with
   ``sequence`` = the header's ``seq``;
 * messages in the order the recorder received them (per key this is the publisher's order);
 * metadata record ``run``: prefix, vehicle, clock, locator, and the scenario as JSON when the
-  recording was made by ``hil run --record``.
+  recording was made by ``hil run --record``; a fleet's (docs/fleet.md) also ``vehicles``
+  (the ids, comma-separated) and ``shared_id`` (= ``vehicle``), and its channels are every
+  vehicle's keys and the shared ones (``hil/fleet/ship/truth``, ``hil/fleet/clock/tick``).
 
 Payloads that are not valid messages (injected faults, a device in bring-up) are recorded too,
 on their key's channel, with ``publish_time`` 0 when their header cannot be read.
@@ -26,7 +28,9 @@ Beside these raw channels the recorder writes the **decoded view** of the run
 buffers, events), channels whose names start with ``/``, schema encoding ``protobuf`` (Foxglove
 schemas) or ``jsonschema``, message encoding ``protobuf`` or ``json``, ``log_time`` = the
 recording's start (wall clock, Unix ns, metadata record ``view``) + the message's simulated
-``t_s``, so Foxglove plays them at simulated speed. :func:`read_mcap` reads only the raw channels.
+``t_s``, so Foxglove plays them at simulated speed. :func:`read_mcap` reads only the raw channels;
+:func:`convert_recording` writes a recording's decoded view anew from its raw channels
+(``hil view FILE.mcap``).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -45,6 +49,9 @@ from hil.observe.foxglove.channels import ChannelClock, ViewMessage
 from hil.observe.wire import header_seq, header_time_s, message_class_for, split_key
 from shared.protocol import HEADER_SIZE, MAGIC, MESSAGE_TYPES, TOPICS, Message
 from shared.protocol_doc import message_table
+
+if TYPE_CHECKING:
+    from hil.observe.foxglove.convert import View
 
 ENCODING = "hil-binary-v1"
 """Schema and message encoding name of this project's binary format, protocol version 1."""
@@ -262,3 +269,61 @@ def read_mcap(path: Path) -> Recording:
         for m in make_reader(f).iter_metadata():
             meta[m.name] = dict(m.metadata)
     return Recording(msgs, meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Converting
+
+
+@dataclass(frozen=True)
+class Converted:
+    """What :func:`convert_recording` wrote: raw and decoded message counts, the vehicles."""
+
+    raw: int
+    view: int
+    vehicles: tuple[str, ...]
+
+
+def convert_recording(src: Path, dst: Path, view: View | None = None) -> Converted:
+    """Write ``src``'s raw channels to ``dst`` unchanged, with their decoded view made anew.
+
+    ``view`` is the converter (default: the one the ``run`` metadata calls for,
+    :func:`hil.observe.foxglove.fleet.view_builder_for_run`: a fleet's recording shows every
+    vehicle). ``src``'s own decoded channels are left out (``dst`` has the new ones); the
+    decoded log times start at ``src``'s ``view`` epoch, else at its first raw message.
+    """
+    from hil.observe.foxglove.convert import view_of
+    from hil.observe.foxglove.fleet import FleetViewBuilder, view_builder_for_run
+
+    with open(src, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    run = meta.get("run", {})
+    builder = view if view is not None else view_builder_for_run(run)
+    epoch = _int_or_none(meta.get("view", {}).get("epoch_ns"))
+    raw = 0
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        log = McapLog(out)
+        log.metadata("run", run)
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != ENCODING:
+                continue  # the source's own decoded channels: made anew below
+            if raw == 0:  # the decoded channels' time origin, as the recorder writes it
+                epoch = int(message.log_time) if epoch is None else epoch
+                log.metadata("view", {"epoch_ns": str(epoch), "time": "epoch_ns + t_s"})
+            assert epoch is not None
+            data = bytes(message.data)
+            log.write(channel.topic, data, message.log_time)
+            log.write_view(view_of(builder, channel.topic, data), epoch)
+            raw += 1
+        log.close()
+    n_view = sum(n for topic, n in log.counts.items() if topic.startswith("/"))
+    vehicles = builder.vehicles if isinstance(builder, FleetViewBuilder) else ()
+    return Converted(raw, n_view, vehicles)
+
+
+def _int_or_none(text: str | None) -> int | None:
+    try:
+        return None if text is None else int(text)
+    except ValueError:
+        return None

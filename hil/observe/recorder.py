@@ -2,6 +2,11 @@
 joins the run from its own Zenoh session and writes every message under
 ``PREFIX/VEHICLE/**``, byte for byte, with the decoded view beside it (:mod:`hil.observe.mcap`
 describes the file). :func:`recording_run` attaches one to a launch.
+
+A fleet (docs/fleet.md: ``fleet`` names its vehicles, ``vehicle`` is then the shared id)
+is recorded whole, ``PREFIX/**``: every vehicle's keys and the shared ship's and tick's; the
+recorder waits for every member's status and dones, and the ``run`` metadata says
+``vehicles`` and ``shared_id``.
 """
 
 from __future__ import annotations
@@ -19,10 +24,11 @@ from typing import IO, Any
 import zenoh
 
 from hil.harness.options import RunOptions
-from hil.observe.foxglove.convert import ViewBuilder, view_of
+from hil.observe.foxglove.convert import View, ViewBuilder, view_of
 from hil.observe.mcap import McapLog
 from hil.observe.wire import DONE_PREFIX, split_key
 from shared.bus import BusConfig, query_json, zenoh_config
+from shared.names import member_id
 from shared.protocol import TOPICS_BY_ID, DecodeError, Done, alive_key, decode, status_key
 from shared.security import SecurityConfig
 
@@ -41,11 +47,17 @@ class _RunLink:
         Peer mode, the run's locators, prefix, vehicle and security.
     key_expr : str
         What to subscribe to.
+    fleet : bool, optional
+        A fleet run: every vehicle's services answer and hold tokens, not only
+        ``cfg.vehicle``'s (the shared id's).
     """
 
-    def __init__(self, cfg: BusConfig, key_expr: str) -> None:
+    def __init__(self, cfg: BusConfig, key_expr: str, fleet: bool = False) -> None:
         self.cfg = cfg
         self.key_expr = key_expr
+        self.fleet = fleet
+        # Where the services' statuses and tokens are: under the vehicle, or every chunk.
+        self._chunk = "*" if fleet else cfg.vehicle
         self.session: zenoh.Session | None = None
         self._sub: Any = None
         self._alive_sub: Any = None
@@ -67,18 +79,26 @@ class _RunLink:
         if alive:
 
             def on_alive(sample: zenoh.Sample) -> None:
-                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                name = self.member_of(str(sample.key_expr))
                 up = sample.kind == zenoh.SampleKind.PUT
                 put((_ALIVE if up else _GONE, name.encode(), time.time_ns()))
 
             self._alive_sub = self.session.liveliness().declare_subscriber(
-                alive_key(self.cfg.prefix, self.cfg.vehicle, "*"), on_alive, history=True
+                alive_key(self.cfg.prefix, self._chunk, "*"), on_alive, history=True
             )
         self._barrier()
         zids = self._wait_linked()
         if zids:
             self._barrier()
             self._peer_barrier(zids)
+
+    def member_of(self, token_key: str) -> str:
+        """The member a liveliness token's key names: the service (one vehicle), or in a
+        fleet its member name (``plant@auv2``; the ship's bare)."""
+        chunks = token_key.split("/")
+        if not self.fleet or len(chunks) < 4:
+            return chunks[-1]
+        return member_id(chunks[-1], chunks[1], self.cfg.vehicle)
 
     def _barrier(self) -> None:
         """A round trip to the router: it has processed our subscription when it answers."""
@@ -94,7 +114,7 @@ class _RunLink:
         services' session ids (empty: none to wait for)."""
         assert self.session is not None
         info = self.session.info
-        key = status_key(self.cfg.prefix, self.cfg.vehicle, "*")
+        key = status_key(self.cfg.prefix, self._chunk, "*")
         deadline = time.monotonic() + timeout_s
         zids = {str(r["zid"]) for r in query_json(self.session, key, 1.0) if r.get("zid")}
         while zids and time.monotonic() < deadline:
@@ -110,7 +130,7 @@ class _RunLink:
         messages of the run (tick 1's fix, its thrust) to the subscribers it knew before ours
         (seen: 59 of 60 recorded under ``tools/busy``)."""
         assert self.session is not None
-        key = status_key(self.cfg.prefix, self.cfg.vehicle, "*")
+        key = status_key(self.cfg.prefix, self._chunk, "*")
         deadline = time.monotonic() + timeout_s
         answered: set[str] = set()
         while not zids <= answered and time.monotonic() < deadline:
@@ -151,9 +171,14 @@ class Recorder:
         What to record instead of ``prefix/vehicle/**``.
     security : SecurityConfig, optional
         A secure run: the recorder's certificate (docs/security.md).
-    view : ViewBuilder or None, optional
-        Converter of the decoded channels (default: one with the paper's geometry);
-        ``False`` records the raw channels only.
+    view : View or None, optional
+        Converter of the decoded channels (default: one with the paper's geometry; a fleet's
+        from :func:`hil.observe.foxglove.fleet.view_builder_for`); ``False`` records the raw
+        channels only.
+    fleet : sequence of str, optional
+        A fleet run's vehicle ids (``vehicle`` is then the fleet's shared id): everything
+        under ``prefix/**`` is recorded, and the ``run`` metadata has ``vehicles`` (comma-
+        separated) and ``shared_id``. Empty: one vehicle.
     """
 
     def __init__(
@@ -165,15 +190,20 @@ class Recorder:
         metadata: dict[str, str] | None = None,
         key_expr: str | None = None,
         security: SecurityConfig | None = None,
-        view: ViewBuilder | bool | None = None,
+        view: View | bool | None = None,
+        fleet: Sequence[str] = (),
     ) -> None:
         self.path = Path(path)
         self.security = security
         self.connect = tuple(connect)
         self.prefix = prefix
         self.vehicle = vehicle
-        self.key_expr = key_expr or f"{prefix}/{vehicle}/**"
+        self.fleet = tuple(fleet)
+        # A fleet: every vehicle's keys and the shared ones (the ship, the tick) under prefix.
+        self.key_expr = key_expr or (f"{prefix}/**" if self.fleet else f"{prefix}/{vehicle}/**")
         self.meta = {"prefix": prefix, "vehicle": vehicle, "locator": ",".join(self.connect)}
+        if self.fleet:  # a one-vehicle recording keeps exactly the entries it always had
+            self.meta.update(vehicles=",".join(self.fleet), shared_id=vehicle)
         self.meta.update(metadata or {})
         self._q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self._link: _RunLink | None = None
@@ -183,11 +213,11 @@ class Recorder:
         self._lock = threading.Lock()
         self._received = 0
         self._last_rx = time.monotonic()
-        self._dones: dict[str, Done] = {}
+        self._dones: dict[tuple[str, str], Done] = {}  # by (key's vehicle chunk, service)
         self._key_counts: Counter[str] = Counter()
         self.error: BaseException | None = None
-        self.view: ViewBuilder | None = (
-            None if view is False else view if isinstance(view, ViewBuilder) else ViewBuilder()
+        self.view: View | None = (
+            None if view is False else ViewBuilder() if view is None or view is True else view
         )
         self.view_s = 0.0  # CPU time spent converting and writing the decoded channels
         self._epoch_ns = time.time_ns()
@@ -214,7 +244,7 @@ class Recorder:
             connect=self.connect,
             security=self.security,
         )
-        self._link = _RunLink(cfg, self.key_expr)
+        self._link = _RunLink(cfg, self.key_expr, fleet=bool(self.fleet))
         self._link.open(self._q.put, alive=self.view is not None)
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -245,10 +275,10 @@ class Recorder:
                 self._received += 1
                 self._last_rx = time.monotonic()
                 self._key_counts[key] += 1
-                _p, _v, suffix = split_key(key)
+                _p, chunk, suffix = split_key(key)
                 if suffix.startswith(DONE_PREFIX):
                     with contextlib.suppress(DecodeError):
-                        self._dones[suffix[len(DONE_PREFIX) :]] = decode(payload, Done)
+                        self._dones[chunk, suffix[len(DONE_PREFIX) :]] = decode(payload, Done)
 
     def complete(self) -> bool:
         """True when every message the last recorded dones account for has been recorded."""
@@ -257,12 +287,13 @@ class Recorder:
                 return time.monotonic() - self._last_rx > 0.3
             if len({d.tick for d in self._dones.values()}) > 1:
                 return False
-            for d in self._dones.values():
+            # A service puts under the chunk its done is under (a fleet's ship: the shared id).
+            for (chunk, _service), d in self._dones.items():
                 for tid, count in d.counts().items():
                     topic = TOPICS_BY_ID.get(tid)
                     if topic is None:
                         continue
-                    key = topic.key(self.prefix, self.vehicle)
+                    key = topic.key(self.prefix, chunk)
                     if self._key_counts[key] < count:
                         return False
             return True
@@ -311,7 +342,7 @@ def recording_run(
     path: Path | None,
     opts: RunOptions,
     metadata: dict[str, str] | None = None,
-    view: ViewBuilder | bool | None = None,
+    view: View | bool | None = None,
     holder: list[Recorder] | None = None,
 ) -> Iterator[RunOptions]:
     """``opts`` extended to record the run to ``path`` (unchanged when ``path`` is None).
@@ -319,7 +350,8 @@ def recording_run(
     The recorder joins once every service is alive (``on_ready``) and, before the launcher
     stops anything, waits until it holds every message the last dones account for
     (``before_stop``); the file is finished on every exit path. ``view``: the converter of
-    the decoded channels (None: the paper's geometry; False: raw channels only).
+    the decoded channels (None: the paper's geometry; False: raw channels only). A fleet run
+    (``opts.fleet``) is recorded whole (:class:`Recorder`'s ``fleet``).
     """
     if path is None:
         yield opts
@@ -340,6 +372,7 @@ def recording_run(
             metadata=meta,
             security=security,
             view=view,
+            fleet=opts.fleet,
         )
         rec.start()
         holder.append(rec)

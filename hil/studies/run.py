@@ -90,7 +90,7 @@ def execute(
         opts = replace(opts, secure=True, keys_dir=keys)
     if sc.is_fleet:
         opts = replace(opts, vehicle=sc.fleet.shared_id, fleet=sc.vehicle_ids)
-        return _execute_fleet(sc, opts, record, view_port, shadow)
+        return _execute_fleet(sc, opts, record, view_port, view_host, shadow)
     meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     view = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
     live = ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
@@ -115,19 +115,29 @@ def execute(
 
 
 def _execute_fleet(
-    sc: Scenario, opts: RunOptions, record: Path | None, view_port: int | None, shadow: bool
+    sc: Scenario,
+    opts: RunOptions,
+    record: Path | None,
+    view_port: int | None,
+    view_host: str,
+    shadow: bool,
 ) -> dict[str, Any]:
-    """A fleet run (docs/fleet.md): the launch, then each vehicle's results and the fleet's
-    (hil/results/fleet_document.py)."""
+    """A fleet run (docs/fleet.md): the launch, recorded (``record``) and served live
+    (``view_port``) with every vehicle and the shared ship as :func:`execute` does for one
+    vehicle, then each vehicle's results and the fleet's (hil/results/fleet_document.py)."""
     from hil.harness.options import RunError
+    from hil.observe.foxglove.fleet import view_builder_for
     from hil.results.fleet_document import write_fleet_results
 
-    refused = [(record, "--record"), (view_port, "--view"), (shadow, "--shadow")]
-    for given, what in refused:
-        if given:
-            raise RunError(f"{what} is not supported in a fleet run yet (docs/fleet.md)")
+    if shadow:
+        raise RunError("--shadow is not supported in a fleet run yet (docs/fleet.md)")
+    meta = {"scenario": json.dumps(to_mapping(sc)), "clock": sc.clock, "recorded_by": "hil run"}
     try:
-        rec = run_scenario(sc, opts)
+        with (
+            recording_run(record, opts, meta, view=view_builder_for(sc)) as rec_opts,
+            viewing_run(view_port, rec_opts, view_builder_for(sc), view_host) as run_opts,
+        ):
+            rec = run_scenario(sc, run_opts)
         doc = write_fleet_results(sc, rec, opts.out_dir, extra={"secure": opts.secure})
     except BaseException as exc:  # cut short: say so, then go on failing
         reason = cut_short_reason(exc)

@@ -35,7 +35,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +43,7 @@ from typing import Any
 
 import yaml
 
-from hil.harness.scenario import Scenario
+from hil.harness.scenario import VEHICLE_SECTIONS, Scenario
 from hil.studies.cluster import ClusterSpec, Task, project_fingerprint, run_tasks
 from shared.config import from_mapping, to_mapping
 from shared.names import SERVICES
@@ -59,6 +59,13 @@ TABLE_METRICS = (
     "link_outage_s",
     "watchdog_trips",
 )
+FLEET_METRICS = ("fleet.goodput_bps", "fleet.jain_fairness", "fleet.min_separation_m")
+"""A fleet's default metrics (docs/fleet.md): keys of its metrics.json ``fleet`` block."""
+FLEET_TABLE_METRICS = (
+    *FLEET_METRICS,
+    "fleet.time_below_limit_s",
+    "fleet.vehicles_in_cone",
+)
 LABELS = {
     "time_in_cone_frac": "time in cone",
     "t_a_s": "t_a [s]",
@@ -69,7 +76,26 @@ LABELS = {
     "link_outage_s": "link outage [s]",
     "watchdog_trips": "watchdog trips",
     "restarts": "restarts",
+    "fleet.goodput_bps": "fleet goodput [bit/s]",
+    "fleet.jain_fairness": "Jain fairness",
+    "fleet.min_separation_m": "min separation [m]",
+    "fleet.time_below_limit_s": "below limit [s]",
+    "fleet.vehicles_in_cone": "vehicles in cone",
 }
+
+
+def metric_of(doc: Mapping[str, Any], key: str) -> Any:
+    """``key`` of a metrics.json: a top-level key, or a dotted path into it
+    (``fleet.goodput_bps``, ``vehicles.auv2.t_a_s``: a fleet's, docs/fleet.md); None when
+    absent."""
+    if key in doc:
+        return doc[key]
+    cur: Any = doc
+    for part in key.split("."):
+        if not isinstance(cur, Mapping) or part not in cur:
+            return None
+        cur = cur[part]
+    return cur
 
 
 def split_values(text: str) -> list[Any]:
@@ -152,6 +178,17 @@ def _slug(text: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_.=" else "_" for ch in text)
 
 
+def set_everywhere(data: dict[str, Any], key: str, value: Any) -> None:
+    """:func:`set_path`, and in a fleet (docs/fleet.md) the same key of every vehicle's own
+    section too (``plant.depth_m``, ``controller.law``): a swept value applies to every vehicle,
+    as a top-level section does. Faults stay top-level: they already apply to every vehicle."""
+    set_path(data, key, value)
+    section = key.split(".", 1)[0]
+    if section in VEHICLE_SECTIONS and section != "faults":
+        for entry in data.get("vehicles") or ():
+            set_path(entry, key, value)
+
+
 def build_grid(
     base: Scenario,
     sets: Sequence[tuple[str, list[Any]]],
@@ -174,8 +211,8 @@ def build_grid(
             for seed in seeds:
                 data = json.loads(json.dumps(base_map))
                 for k, v in values:
-                    set_path(data, k, v)
-                set_path(data, "controller.law", law)
+                    set_everywhere(data, k, v)
+                set_everywhere(data, "controller.law", law)
                 data["seed"] = seed
                 if duration_s is not None:
                     data["duration_s"] = duration_s
@@ -336,7 +373,7 @@ def summarize(results: Sequence[dict[str, Any]], metrics: Sequence[str]) -> list
             "ok": sum(r["status"] == "ok" for r in rs),
         }
         for m in metrics:
-            xs = [x for r in rs if (x := _num(r["metrics"].get(m))) is not None]
+            xs = [x for r in rs if (x := _num(metric_of(r["metrics"], m))) is not None]
             n = len(xs)
             mean = sum(xs) / n if n else None
             sd = (
@@ -393,8 +430,9 @@ def write_tables(
     keys: Sequence[str],
     metrics: Sequence[str],
     seeds: int,
+    table: Sequence[str] = TABLE_METRICS,
 ) -> list[dict[str, Any]]:
-    cols = list(dict.fromkeys([*TABLE_METRICS, *metrics, "restarts", "wall_s"]))
+    cols = list(dict.fromkeys([*table, *metrics, "restarts", "wall_s"]))
     with (out / "sweep.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow([*keys, "controller", "seed", "status", "complete", *cols, "dir"])
@@ -408,7 +446,7 @@ def write_tables(
                     p.seed,
                     r["status"],
                     bool(m.get("complete", r["status"] == "ok")) and r["status"] == "ok",
-                    *("" if m.get(c) is None else m.get(c) for c in cols),
+                    *("" if (v := metric_of(m, c)) is None else v for c in cols),
                     r["dir"],
                 ]
             )
@@ -427,7 +465,7 @@ def write_tables(
                     *("" if row[c][s] is None else row[c][s] for c in cols for s in stats),
                 ]
             )
-    md = summary_markdown(rows, keys, list(dict.fromkeys([*metrics, *TABLE_METRICS])), seeds)
+    md = summary_markdown(rows, keys, list(dict.fromkeys([*metrics, *table])), seeds)
     (out / "summary.md").write_text(md + "\n", encoding="utf-8")
     return rows
 
@@ -514,6 +552,10 @@ def sweep(
     ``--group`` among them each run's services share one process unless ``separate``.
     ``cluster``: the runs as Dask tasks (:mod:`hil.studies.cluster`) instead of ``jobs``
     local processes; the tables are the same."""
+    table: Sequence[str] = TABLE_METRICS
+    if base.is_fleet:  # a fleet's metrics.json has its per-run figures in `fleet`
+        table = FLEET_TABLE_METRICS
+        metrics = FLEET_METRICS if tuple(metrics) == DEFAULT_METRICS else metrics
     points = build_grid(base, sets, controllers, seeds, duration_s)
     (out / "points").mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -527,7 +569,7 @@ def sweep(
     else:
         results = _sweep_here(points, out, jobs, run_args, layout, progress)
     keys = [k for k, _ in sets]
-    rows = write_tables(out, results, keys, metrics, len(seeds))
+    rows = write_tables(out, results, keys, metrics, len(seeds), table)
     plot_sweep(out / "sweep.png", rows, keys, metrics)
     wall = time.monotonic() - t0
     meta = {

@@ -43,7 +43,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -61,6 +61,7 @@ from hil.observe.foxglove.channels import (
     CH_SHIP_POSE,
     CH_TELEMETRY,
     CH_THRUST,
+    CHANNELS,
     AcousticBufferProto,
     ViewChannel,
     ViewMessage,
@@ -187,7 +188,16 @@ class ViewBuilder:
         """A payload on ``key`` did not decode: logged the first time and every 100th after."""
         return self.events.undecodable(self.t_last_s if t_s is None else t_s, key, reason)
 
+    @property
+    def channels(self) -> tuple[ViewChannel, ...]:
+        """Every channel this builder may write (what the live view advertises)."""
+        return CHANNELS
+
     # -- messages -----------------------------------------------------------------------------
+    def on_keyed(self, key: str, msg: Message) -> list[ViewMessage]:
+        """:meth:`on_message`: one vehicle's messages need no routing by ``key``."""
+        return self.on_message(msg)
+
     def on_message(self, msg: Message) -> list[ViewMessage]:
         """The view messages of one decoded protocol message (empty for clock and data)."""
         t = float(msg.t_s)
@@ -347,9 +357,27 @@ def convert_all(builder: ViewBuilder, msgs: Iterable[Message]) -> list[ViewMessa
 _NOT_VIEWED = (Done, ClockTick, BeaconParams, DataChunk)
 
 
-def view_of(view: ViewBuilder, key: str, payload: bytes) -> list[ViewMessage]:
+class View(Protocol):
+    """What the recorder and the live view feed: a :class:`ViewBuilder` (one vehicle) or a
+    fleet's builder (:class:`hil.observe.foxglove.fleet.FleetViewBuilder`), which routes
+    each message by its key's vehicle chunk."""
+
+    @property
+    def channels(self) -> tuple[ViewChannel, ...]: ...
+
+    def on_keyed(self, key: str, msg: Message) -> list[ViewMessage]: ...
+
+    def on_service(self, name: str, alive: bool, expected: bool = False) -> list[ViewMessage]: ...
+
+    def on_undecodable(
+        self, key: str, reason: str, t_s: float | None = None
+    ) -> list[ViewMessage]: ...
+
+
+def view_of(view: View, key: str, payload: bytes) -> list[ViewMessage]:
     """The decoded view messages of one raw payload received on ``key`` (see the module
-    docstring); an undecodable payload gives its ``/events`` entry."""
+    docstring); an undecodable payload gives its ``/events`` entry. ``view`` routes by the
+    key (a fleet's builder) or not (one vehicle's)."""
     _p, _v, suffix = split_key(key)
     cls = message_class_for(suffix)
     if cls is None or cls in _NOT_VIEWED:
@@ -358,4 +386,4 @@ def view_of(view: ViewBuilder, key: str, payload: bytes) -> list[ViewMessage]:
         msg = decode(payload, cls)
     except DecodeError as exc:
         return view.on_undecodable(key, str(exc), header_time_s(payload))
-    return view.on_message(msg)
+    return view.on_keyed(key, msg)

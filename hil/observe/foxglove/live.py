@@ -2,7 +2,8 @@
 
 :class:`LiveView` starts foxglove-sdk's WebSocket server (subprotocol ``foxglove.sdk.v1``,
 127.0.0.1 unless told otherwise, read-only: no client publishing, parameters or services),
-advertises every channel of :data:`hil.observe.foxglove.channels.CHANNELS` at once, then joins
+advertises every channel of its builder at once (one vehicle's:
+:data:`hil.observe.foxglove.channels.CHANNELS`), then joins
 the run over Zenoh (as ``hil record`` does), converts each message with :class:`ViewBuilder` on
 its own thread and logs it to the server (log time = start wall clock + simulated time). The same
 channels are in every ``--record`` recording; ``docs/viewing.md`` describes them and the layout.
@@ -11,6 +12,10 @@ The run's messages are taken in only while some client is subscribed to some cha
 view open, the session follows the services' liveliness alone, and the run's messages cost the
 launcher's process nothing (a 20 s lockstep run with ``--view`` and no client took 1.1-2.2x
 the wall time of one without, docs/performance.md).
+
+A fleet (``fleet``: its vehicle ids; ``vehicle`` is then the shared id) is viewed whole:
+every vehicle's keys and the ship's (``PREFIX/**``), converted by a
+:class:`~hil.observe.foxglove.fleet.FleetViewBuilder`, whose channels are advertised.
 
 Used by ``hil run --view [PORT]`` (:func:`viewing_run`) and ``hil view --run OUT | --connect L``.
 """
@@ -32,11 +37,11 @@ import foxglove
 import zenoh
 
 from hil.harness.options import RunError, RunOptions
-from hil.observe.foxglove.channels import CHANNELS, ChannelClock, ViewChannel, ViewMessage
-from hil.observe.foxglove.convert import ViewBuilder, view_of
-from hil.observe.foxglove.events import planned_events
-from hil.observe.foxglove.scene import geometry_from_scenario
+from hil.observe.foxglove.channels import ChannelClock, ViewChannel, ViewMessage
+from hil.observe.foxglove.convert import View, ViewBuilder, view_of
+from hil.observe.foxglove.fleet import view_builder_for
 from shared.bus import BusConfig, zenoh_config
+from shared.names import member_id
 from shared.protocol import alive_key
 
 DEFAULT_PORT = 8765
@@ -53,25 +58,31 @@ class LiveView:
     ----------
     host, port : str, int
         Where the server listens (port 0: a free one; read :attr:`port` after :meth:`serve`).
-    view : ViewBuilder, optional
-        The converter (default: the paper's geometry, no planned faults).
+    view : View, optional
+        The converter (default: the paper's geometry, no planned faults; a fleet's from
+        :func:`~hil.observe.foxglove.fleet.view_builder_for`).
     prefix, vehicle : str
-        Key prefix of the run.
+        Key prefix of the run (a fleet's: ``vehicle`` is its shared id).
+    fleet : sequence of str, optional
+        A fleet run's vehicle ids: everything under ``prefix/**`` is viewed. Empty: one
+        vehicle.
     """
 
     def __init__(
         self,
         host: str = "127.0.0.1",
         port: int = DEFAULT_PORT,
-        view: ViewBuilder | None = None,
+        view: View | None = None,
         prefix: str = "hil",
         vehicle: str = "auv1",
+        fleet: Sequence[str] = (),
     ) -> None:
         self.host = host
         self.requested_port = port
-        self.view = view or ViewBuilder()
+        self.view: View = view or ViewBuilder()
         self.prefix = prefix
         self.vehicle = vehicle
+        self.fleet = tuple(fleet)
         self.ctx = foxglove.Context()
         self.server: Any = None
         self.channels: dict[str, Any] = {}
@@ -109,7 +120,7 @@ class LiveView:
             context=self.ctx,
             server_listener=_Demand(self),
         )
-        for ch in CHANNELS:
+        for ch in self.view.channels:
             self.channels[ch.topic] = _fox_channel(ch, self.ctx)
 
     def join(self, connect: Sequence[str]) -> None:
@@ -121,19 +132,27 @@ class LiveView:
         put = self._q.put
 
         def on_alive(sample: zenoh.Sample) -> None:
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            name = self._member_of(str(sample.key_expr))
             put((_ALIVE if sample.kind == zenoh.SampleKind.PUT else _GONE, name.encode()))
 
         self._thread = threading.Thread(target=self._loop, name="live-view", daemon=True)
         self._thread.start()
+        chunk = "*" if self.fleet else self.vehicle  # a fleet: every vehicle's tokens
         self._subs.append(
             session.liveliness().declare_subscriber(
-                alive_key(self.prefix, self.vehicle, "*"), on_alive, history=True
+                alive_key(self.prefix, chunk, "*"), on_alive, history=True
             )
         )
         with self._demand:
             self._session = session
             self._follow_demand()
+
+    def _member_of(self, token_key: str) -> str:
+        """The member a token's key names: the service, or a fleet's ``plant@auv2``."""
+        chunks = token_key.split("/")
+        if not self.fleet or len(chunks) < 4:
+            return chunks[-1]
+        return member_id(chunks[-1], chunks[1], self.vehicle)
 
     def viewer(self, client_id: int, channel_id: int, subscribed: bool) -> None:
         """A client subscribed to a channel, or unsubscribed (the server's listener)."""
@@ -153,7 +172,7 @@ class LiveView:
             def on_sample(sample: zenoh.Sample) -> None:
                 put((str(sample.key_expr), sample.payload.to_bytes()))
 
-            key = f"{self.prefix}/{self.vehicle}/**"
+            key = f"{self.prefix}/**" if self.fleet else f"{self.prefix}/{self.vehicle}/**"
             self._data_sub = self._session.declare_subscriber(key, on_sample)
             self.attached += 1
         elif not self._viewers and self._data_sub is not None:
@@ -224,8 +243,9 @@ def _fox_channel(ch: ViewChannel, ctx: foxglove.Context) -> Any:
     )
 
 
-def builder_for_run_dir(run_dir: Path | None) -> ViewBuilder:
-    """A converter with the run's scenario (``OUT/scenario.json``) when there is one."""
+def builder_for_run_dir(run_dir: Path | None) -> View:
+    """A converter with the run's scenario (``OUT/scenario.json``) when there is one (a
+    fleet's: every vehicle's, :func:`~hil.observe.foxglove.fleet.view_builder_for`)."""
     from hil.harness.scenario import Scenario
     from shared.config import ConfigError, from_mapping
 
@@ -236,25 +256,37 @@ def builder_for_run_dir(run_dir: Path | None) -> ViewBuilder:
         sc = from_mapping(Scenario, json.loads(path.read_text(encoding="utf-8")), where=str(path))
     except (ConfigError, ValueError):
         return ViewBuilder()  # an older or foreign run folder: the paper's geometry
-    return ViewBuilder(geometry_from_scenario(sc), planned_events(sc))
+    return view_builder_for(sc)
+
+
+def fleet_of_run_dir(run_dir: Path | None) -> tuple[str, ...]:
+    """A fleet run's vehicle ids from ``OUT/run.json`` (empty: one vehicle, or none known)."""
+    path = None if run_dir is None else run_dir / "run.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8")) if path is not None else {}
+    except (OSError, ValueError):
+        return ()
+    vehicles = info.get("vehicles") if isinstance(info, dict) else None
+    return tuple(str(v) for v in vehicles) if isinstance(vehicles, list) else ()
 
 
 @contextlib.contextmanager
 def viewing_run(
     port: int | None,
     opts: RunOptions,
-    view: ViewBuilder,
+    view: View,
     host: str = "127.0.0.1",
 ) -> Iterator[RunOptions]:
     """``opts`` extended to serve the run live (unchanged when ``port`` is None).
 
     The server starts at once (``OUT/view.json`` says where, so a client can connect before
-    the clock starts) and joins the run's router once every service is alive.
+    the clock starts) and joins the run's router once every service is alive. A fleet run
+    (``opts.fleet``) is served whole, with ``view`` a fleet's builder.
     """
     if port is None:
         yield opts
         return
-    live = LiveView(host, port, view, opts.prefix, opts.vehicle)
+    live = LiveView(host, port, view, opts.prefix, opts.vehicle, opts.fleet)
     try:
         live.serve()
     except Exception as exc:  # the SDK raises its own error type when the port is taken

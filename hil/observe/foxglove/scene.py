@@ -133,8 +133,11 @@ def covariance_ellipse(cov_xx: float, cov_xy: float, cov_yy: float) -> tuple[flo
 # Transforms and the scene's entities
 
 
-def transforms(t_s: float, ship: ShipState | None, auv: AuvState | None) -> ViewMessage:
-    """``/tf`` at ``t_s``: ``enu`` -> ``ned``, and ``ned`` -> each body seen so far."""
+def transforms(
+    t_s: float, ship: ShipState | None, auv: AuvState | None, auv_frame: str = FRAME_AUV
+) -> ViewMessage:
+    """``/tf`` at ``t_s``: ``enu`` -> ``ned``, and ``ned`` -> each body seen so far (the AUV's
+    body frame is ``auv_frame``: a fleet names each vehicle's, ``auv2/base_link``)."""
     ts = stamp(t_s)
     tfs = [
         FrameTransform(
@@ -148,7 +151,7 @@ def transforms(t_s: float, ship: ShipState | None, auv: AuvState | None) -> View
     if ship is not None:
         tfs.append(_body_tf(ts, FRAME_SHIP, ship.x_m, ship.y_m, 0.0, ship.heading_rad))
     if auv is not None:
-        tfs.append(_body_tf(ts, FRAME_AUV, auv.x_m, auv.y_m, auv.depth_m, auv.psi_rad))
+        tfs.append(_body_tf(ts, auv_frame, auv.x_m, auv.y_m, auv.depth_m, auv.psi_rad))
     return ViewMessage(CH_TF, t_s, FrameTransforms(transforms=tfs).encode())
 
 
@@ -229,11 +232,20 @@ def _ship_entities(
     return [hull, cone]
 
 
-def _auv_entity(ts: Timestamp, auv: AuvState) -> SceneEntity:
+_AUV_COLOR = (1.0, 0.8, 0.0)
+
+
+def _auv_entity(
+    ts: Timestamp,
+    auv: AuvState,
+    entity_id: str = "auv",
+    label: str = "AUV",
+    color: tuple[float, float, float] = _AUV_COLOR,
+) -> SceneEntity:
     return SceneEntity(
         timestamp=ts,
         frame_id=FRAME_WORLD,
-        id="auv",
+        id=entity_id,
         cylinders=[
             CylinderPrimitive(
                 pose=Pose(
@@ -243,15 +255,20 @@ def _auv_entity(ts: Timestamp, auv: AuvState) -> SceneEntity:
                 size=Vector3(x=0.6, y=0.6, z=2.5),
                 bottom_scale=1.0,
                 top_scale=1.0,
-                color=_rgba(1.0, 0.8, 0.0, 1.0),
+                color=_rgba(*color, 1.0),
             )
         ],
-        texts=[_label(auv.x_m, auv.y_m, auv.depth_m + 1.0, "AUV")],
+        texts=[_label(auv.x_m, auv.y_m, auv.depth_m + 1.0, label)],
     )
 
 
 def _optical_line(
-    ts: Timestamp, ship: ShipState, auv: AuvState, link: LinkStatus | None, g: ViewGeometry
+    ts: Timestamp,
+    ship: ShipState,
+    auv: AuvState,
+    link: LinkStatus | None,
+    g: ViewGeometry,
+    entity_id: str = "optical_line",
 ) -> SceneEntity:
     up = link is not None and bool(link.link_up)
     rate = 0.0 if link is None else link.bitrate_bps
@@ -259,7 +276,7 @@ def _optical_line(
     return SceneEntity(
         timestamp=ts,
         frame_id=FRAME_WORLD,
-        id="optical_line",
+        id=entity_id,
         lines=[
             LinePrimitive(
                 thickness=0.15,
@@ -274,11 +291,13 @@ def _optical_line(
     )
 
 
-def _hydrophones(ts: Timestamp, g: ViewGeometry) -> SceneEntity:
+def _hydrophones(
+    ts: Timestamp, g: ViewGeometry, frame: str = FRAME_AUV, entity_id: str = "hydrophones"
+) -> SceneEntity:
     return SceneEntity(
         timestamp=ts,
-        frame_id=FRAME_AUV,
-        id="hydrophones",
+        frame_id=frame,
+        id=entity_id,
         frame_locked=True,
         spheres=[
             SpherePrimitive(
@@ -291,12 +310,14 @@ def _hydrophones(ts: Timestamp, g: ViewGeometry) -> SceneEntity:
     )
 
 
-def _fix_entity(ts: Timestamp, fix: Fix) -> SceneEntity:
+def _fix_entity(
+    ts: Timestamp, fix: Fix, frame: str = FRAME_AUV, entity_id: str = "fix"
+) -> SceneEntity:
     major, minor, angle = covariance_ellipse(fix.cov_xx, fix.cov_xy, fix.cov_yy)
     return SceneEntity(
         timestamp=ts,
-        frame_id=FRAME_AUV,
-        id="fix",
+        frame_id=frame,
+        id=entity_id,
         frame_locked=True,
         spheres=[
             SpherePrimitive(
