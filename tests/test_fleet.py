@@ -183,7 +183,8 @@ def fleet_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path
         ("all", (SERVICES,)),
     ):
         d = tmp_path_factory.mktemp(f"fleet-{layout}")
-        out[layout] = (d, execute(sc, d, progress=False, groups=groups))
+        record = d / "fleet.mcap" if layout == "all" else None
+        out[layout] = (d, execute(sc, d, progress=False, groups=groups, record=record))
     return out
 
 
@@ -226,6 +227,25 @@ def test_fleet_metrics_have_every_vehicle_and_the_fleet_block(
     assert {"ship.log", "plant@auv2.log", "ship_modem@auv4.log"} <= logs
     run = json.loads((out / "run.json").read_text())
     assert run["vehicle"] == "fleet" and run["vehicles"] == ["auv1", "auv2", "auv3", "auv4"]
+
+
+@pytest.mark.multiproc
+def test_a_fleet_recording_reports_what_the_run_wrote(
+    fleet_runs: dict[str, tuple[Path, dict[str, Any]]], tmp_path: Path
+) -> None:
+    from hil.results.report import report
+
+    out, doc = fleet_runs["all"]
+    rep, where = report(out / "fleet.mcap", tmp_path / "rep")
+    assert "stored in the recording" in where
+    assert (tmp_path / "rep" / "series.csv").read_bytes() == (out / "series.csv").read_bytes()
+    for vid, block in doc["vehicles"].items():
+        for key in ("t_a_s", "t_b_s", "rmse_x_m", "bits_delivered", "loc_rmse_m"):
+            assert rep["vehicles"][vid][key] == block[key], (vid, key)
+    assert rep["fleet"]["min_separation_m"] == doc["fleet"]["min_separation_m"]
+    # Each member's messages are counted as its own (plant@auv2), not summed per service.
+    published = {s["name"]: s["published"] for s in rep["vehicles"]["auv2"]["services"]}
+    assert published["plant"] == 2 * 81 and published["ship"] > 0
 
 
 @pytest.mark.multiproc

@@ -96,14 +96,16 @@ def test_the_closest_pair_changes_over_time() -> None:
     assert pairs[4] == ("auv1", "auv2")  # tie at 3 m (auv3 at 6): the first pair in order
 
 
-def test_different_sample_grids_meet_on_the_common_time_stamps() -> None:
+def test_different_sample_grids_meet_by_zero_order_hold() -> None:
     t1 = np.arange(11) * 0.1  # 0.1 * 3 = 0.30000000000000004: equal to 0.3 within 1e-6 s
-    t2 = np.array([0.0, 0.2, 0.4, 0.8, 1.0])  # every 0.2 s, 0.6 s missing (a hole)
+    t2 = np.array([0.0, 0.2, 0.4, 0.8, 1.0])  # every 0.2 s, 0.6 s missing
     x1 = t1 * 10.0  # 1 m per 0.1 s
     x2 = np.array([0.0, 0.0, 0.0, 0.0, math.nan])  # a gap row: not a sample
     t, d, _ = separation_series({"a": (t1, x1, np.zeros(11), 4.0), "b": (t2, x2, np.zeros(5), 4.0)})
-    np.testing.assert_allclose(t, [0.0, 0.2, 0.4, 0.8], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(d, [0.0, 2.0, 4.0, 8.0], rtol=0, atol=1e-9)
+    # Up to b's last sample (0.8 s), every stamp of either; b's 0.4 s sample holds at 0.5 to
+    # 0.7 s (at most 3 of its 0.2 s steps old).
+    np.testing.assert_allclose(t, np.arange(9) * 0.1, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(d, np.arange(9) * 1.0, rtol=0, atol=1e-9)
     # Rounding: 3 * 0.1 and 0.3 are the same instant.
     t, d, _ = separation_series(
         {"a": (np.array([0.1 * 3]), [0.0], [0.0], 1.0), "b": (np.array([0.3]), [0.0], [0.0], 2.0)}
@@ -120,8 +122,16 @@ def test_depth_may_be_a_series() -> None:
 def test_no_separation_without_two_vehicles_or_common_times() -> None:
     one = separation_series({"a": (T, T, T, 4.0)})
     assert one[0].size == 0 and one[1].size == 0 and one[2] == []
-    apart = separation_series({"a": (T, T, T, 4.0), "b": (T + 0.5, T, T, 4.0)})
+    apart = separation_series({"a": (T, T, T, 4.0), "b": (T + 20.0, T, T, 4.0)})
     assert apart[0].size == 0 and apart[2] == []
+
+
+def test_interleaved_stamps_hold_each_vehicles_last_sample() -> None:
+    # Realtime: each plant keeps its own phase; b is stamped half a step after a.
+    t, d, _ = separation_series({"a": (T, ZERO, ZERO, 4.0), "b": (T + 0.5, T, ZERO, 4.0)})
+    np.testing.assert_allclose(t, np.arange(0.5, 10.01, 0.5))
+    # At 1.0 s b still holds its 0.5 s sample (x = 0): 0 m; at 1.5 s its x = 1: 1 m.
+    assert d[1] == 0.0 and d[2] == 1.0
 
 
 def test_a_track_of_the_wrong_shape_is_refused() -> None:
@@ -206,13 +216,15 @@ def test_fleet_block_with_one_vehicle_has_no_separation() -> None:
 
 
 def test_a_hole_in_the_common_grid_is_noted() -> None:
-    keep = T != 5.0  # auv2 has no sample at 5 s: the grid steps 4 -> 6
+    # auv2 has no sample from 2 to 8 s: its 1 s sample stands for it up to 4 s (3 steps),
+    # then the grid steps 4 -> 9.
+    keep = (T < 2.0) | (T > 8.0)
     holed = (T[keep], (10.0 - T)[keep], ZERO[keep], 5.0)
     block = fleet_block(DOCS, {"auv1": APPROACH["auv1"], "auv2": holed}, 3.0, 100.0)
     assert block["notes"] == [
-        "the common time grid has 1 hole(s), 2.000 s in all, bridged by zero-order hold"
+        "the common time grid has 1 hole(s), 5.000 s in all, bridged by zero-order hold"
     ]
-    assert block["time_below_limit_s"] == 2.0
+    assert block["time_below_limit_s"] == 1.0  # 9 -> 10 s; the held 4 s sample is far
 
 
 def test_fleet_block_refuses_a_zero_duration() -> None:

@@ -50,6 +50,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # ConfigError is a ValueError; so are range checks of overrides
         print(f"hil compare: bad scenario: {exc}", file=sys.stderr)
         return 2
+    if sc.is_fleet:  # its table is the paper's, for one vehicle
+        print(
+            f"hil compare: {sc.name} is a fleet; compare its laws with `hil run {args.scenario} "
+            "--controller pd` and `--controller mpc` (their fleet blocks side by side: "
+            "docs/results.md, the fleet4 study)",
+            file=sys.stderr,
+        )
+        return 2
     out: Path = args.out or default_out(f"compare-{sc.name}")
     try:
         docs, _ = compare(sc, out, progress=not args.quiet)

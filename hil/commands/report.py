@@ -47,6 +47,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"hil report: {args.file} evaluated with {where}")
     for note in doc.get("late_start_notes", []):
         print(f"  NOTE: {note}")
-    print(summary_table(doc))
+    if "fleet" in doc:  # docs/fleet.md: a row per vehicle and the fleet's line
+        from hil.results.fleet import fleet_summary
+
+        print(fleet_summary(doc))
+    else:
+        print(summary_table(doc))
     print(f"  results in {args.out}/ (metrics.json, series.csv, figure.png)")
     return 0

@@ -22,6 +22,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 BUILTIN = (
     "nominal",
+    "fleet4",
     "disturbance",
     "offload",
     "faults_drop",

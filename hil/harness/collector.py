@@ -8,9 +8,10 @@ metrics unnoticed. The payloads are decoded once, when the run is over (:meth:`m
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
+from hil.harness.roster import Roster
 from hil.harness.run_record import RECORDED
 from hil.trust.guard import HarnessGuard
 from shared.bus import Bus
@@ -95,3 +96,55 @@ class Collector:
                 out.append(msg)
             messages[name] = out
         return messages, bad
+
+
+class Collectors:
+    """One :class:`Collector` per vehicle of the run (hil/harness/roster.py): each takes in
+    its vehicle's recorded topics and, in a fleet, the shared ship's under the shared id."""
+
+    def __init__(
+        self, roster: Roster, guard: HarnessGuard, present_s: Callable[[], float | None]
+    ) -> None:
+        self.roster = roster
+        self.by_vehicle = {v: Collector(guard, present_s) for v in roster.vehicles}
+        self.first = self.by_vehicle[roster.vehicles[0]]
+
+    def subscribe(self, bus: Bus, prefix: str) -> None:
+        shared = self.roster.shared_id if self.roster.is_fleet else ""
+        for v, collector in self.by_vehicle.items():
+            collector.subscribe(bus, prefix, v, shared)
+
+    @property
+    def taken(self) -> int:
+        return sum(c.taken for c in self.by_vehicle.values())
+
+    def arrived(self) -> dict[str, int]:
+        """Per topic name, the messages taken in over every vehicle."""
+        out: dict[str, int] = {}
+        for c in self.by_vehicle.values():
+            for t, p in c.recorded.items():
+                out[t] = out.get(t, 0) + len(p)
+        return out
+
+    def complete(self, dones: Mapping[str, Done | None], observers: Iterable[str]) -> bool:
+        """Every recorded message the last ``dones`` (by participant) count has arrived, for
+        every vehicle (its own members', the ship's and the observers' dones)."""
+        extra = list(observers)
+        for v, collector in self.by_vehicle.items():
+            names = [m.name for m in self.roster.of_vehicle(v)] + extra
+            if not collector.complete(dones[n] for n in names):
+                return False
+        return True
+
+    def messages(self) -> tuple[dict[str, list[Any]], dict[str, dict[str, list[Any]]], int]:
+        """The decoded records: one vehicle's (``messages``), or each fleet vehicle's, and
+        how many did not decode."""
+        if not self.roster.is_fleet:
+            messages, bad = self.first.messages()
+            return messages, {}, bad
+        per: dict[str, dict[str, list[Any]]] = {}
+        bad = 0
+        for v, collector in self.by_vehicle.items():
+            per[v], n_bad = collector.messages()
+            bad += n_bad
+        return {}, per, bad

@@ -26,7 +26,7 @@ import time
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
-from hil.harness.collector import Collector
+from hil.harness.collector import Collectors
 from hil.harness.dones import DoneBoard
 from hil.harness.lockstep import LockstepClock
 from hil.harness.options import ROS2_OBSERVER, Progress, RunError, RunOptions
@@ -87,8 +87,8 @@ class Launcher:
             self._count_lies,
         )
         # One collector per vehicle (its own topics, and the ship's under the shared id).
-        self.collectors = {v: Collector(self.guard, self._present_s) for v in self.roster.vehicles}
-        self.collector = self.collectors[self.roster.vehicles[0]]
+        self.collectors = Collectors(self.roster, self.guard, self._present_s)
+        self.collector = self.collectors.first
         self.router: Router | None = None
         self.spawner = Spawner(scenario, opts, self.groups, self._identity, self.roster)
         self.run_secret: RunSecret | None = None
@@ -112,10 +112,9 @@ class Launcher:
             for st in query_status(session, self.opts.prefix, m.vehicle, m.service, 0.5):
                 statuses[m.name] = st
         refused = self.guard.untrusted_by_topic()
-        arrived = dict(refused)
-        for c in self.collectors.values():  # a fleet's topics per name, over its vehicles
-            for t, p in c.recorded.items():
-                arrived[t] = arrived.get(t, 0) + len(p)
+        arrived = self.collectors.arrived()  # a fleet's topics per name, over its vehicles
+        for t, n in refused.items():
+            arrived[t] = arrived.get(t, 0) + n
         return count_lies(pending, statuses, arrived)
 
     def _not_alive(self, names: Any) -> list[str]:
@@ -163,9 +162,7 @@ class Launcher:
         router.bus.refused = self.guard.refuse
         # Recorded messages and dones are taken in on Zenoh's thread (no thread to wake per
         # message); in lockstep the last done of a tick issues the next one from there.
-        shared = self.roster.shared_id if self.roster.is_fleet else ""
-        for v, collector in self.collectors.items():
-            collector.subscribe(router.bus, self.opts.prefix, v, shared)
+        self.collectors.subscribe(router.bus, self.opts.prefix)
         self.clock.subscribe(router.bus, self.opts.prefix, self.roster.shared_id)
         return router
 
@@ -210,30 +207,7 @@ class Launcher:
                 path = self.run_secret.private / f"{name}.key"
                 self.progress(f"{name}'s run key (docs/bringup.md): {path}")
         self.spawner.spawn_all(locator, 0.0)
-        n_procs = len({p.pid for p in self.spawner.procs.values()})
-        self.progress(
-            f"started {len(self.spawner.procs)} services in {n_procs} processes "
-            f"({self.sc.clock} clock) on {locator}"
-            + (
-                f"; a fleet of {len(self.roster.vehicles)} vehicles "
-                f"({', '.join(self.roster.vehicles)}) around one ship"
-                if self.roster.is_fleet
-                else ""
-            )
-            + "".join(
-                f"; {group_label(g, self.roster)} in one process" for g in self.spawner.groups
-            )
-            + (
-                f"; waiting for external {', '.join(self.opts.external)}"
-                if self.opts.external
-                else ""
-            )
-            + "".join(
-                f"; {n} is the ROS 2 bridge: waiting for a ROS 2 node on "
-                f"/{self.opts.vehicle}/cmd/wrench (docs/ros2.md)"
-                for n in self.opts.ros2_front
-            )
-        )
+        self.progress(started_line(self.sc, self.opts, self.spawner, locator))
         names = self.roster.names
         router.wait_alive(
             (*names, ROS2_OBSERVER) if self.opts.ros2_observer else names,
@@ -264,34 +238,15 @@ class Launcher:
     def _settle(self, router: Router) -> None:
         """Let the last messages arrive (everything the last dones count, at most 2 s)."""
         end = time.monotonic() + 2.0
-        while time.monotonic() < end and not self._complete():
+        board = self.board
+        while time.monotonic() < end and not self.collectors.complete(
+            board.dones, board.observers
+        ):
             router.drain(0.02)
         if self.sc.clock == "realtime":
             end = time.monotonic() + 0.2
             while time.monotonic() < end:
                 router.drain(0.02)
-
-    def _complete(self) -> bool:
-        """Every recorded message the last dones count has arrived, for every vehicle."""
-        board = self.board
-        for v, collector in self.collectors.items():
-            names = [m.name for m in self.roster.of_vehicle(v)] + list(board.observers)
-            if not collector.complete(board.dones[n] for n in names):
-                return False
-        return True
-
-    def _messages(self) -> tuple[dict[str, list[Any]], dict[str, dict[str, list[Any]]], int]:
-        """The decoded records: one vehicle's (``messages``), or each fleet vehicle's, and
-        how many did not decode."""
-        if not self.roster.is_fleet:
-            messages, bad = self.collector.messages()
-            return messages, {}, bad
-        per: dict[str, dict[str, list[Any]]] = {}
-        bad = 0
-        for v, collector in self.collectors.items():
-            per[v], n_bad = collector.messages()
-            bad += n_bad
-        return {}, per, bad
 
     def run(self) -> RunRecord:
         """Start, clock, collect, stop. Raises :class:`RunError` with a clear message."""
@@ -344,7 +299,7 @@ class Launcher:
                     log.warning("closing the router session failed: %s", exc)
             if self.secure is not None:
                 self.secure.close()  # an ephemeral set's private keys end with the run
-        messages, per_vehicle, bad = self._messages()
+        messages, per_vehicle, bad = self.collectors.messages()
         return RunRecord(
             messages=messages,
             vehicle_messages=per_vehicle,
@@ -361,7 +316,7 @@ class Launcher:
             service_events=list(supervision.supervisor.events),
             retired_statuses=supervision.retired,
             harness_messages={
-                "recorded_in": sum(c.taken for c in self.collectors.values()),
+                "recorded_in": self.collectors.taken,
                 "dones_in": self.clock.dones_taken,
                 "ticks_out": ticks if self.sc.clock == "lockstep" else 0,
                 "ticks_resent": self.clock.resends,
@@ -398,6 +353,31 @@ class Launcher:
             service_events=list(sup.supervisor.events) if sup is not None else [],
             retired_statuses=sup.retired if sup is not None else {},
         )
+
+
+def started_line(sc: Scenario, opts: RunOptions, spawner: Spawner, locator: str) -> str:
+    """The progress line of a run whose processes were started: how many, the fleet, the
+    process groups, who is waited for."""
+    roster = spawner.roster
+    n_procs = len({p.pid for p in spawner.procs.values()})
+    parts = [
+        f"started {len(spawner.procs)} services in {n_procs} processes ({sc.clock} clock) on "
+        f"{locator}"
+    ]
+    if roster.is_fleet:
+        parts.append(
+            f"a fleet of {len(roster.vehicles)} vehicles ({', '.join(roster.vehicles)}) "
+            "around one ship"
+        )
+    parts += [f"{group_label(g, roster)} in one process" for g in spawner.groups]
+    if opts.external:
+        parts.append(f"waiting for external {', '.join(opts.external)}")
+    parts += [
+        f"{n} is the ROS 2 bridge: waiting for a ROS 2 node on /{opts.vehicle}/cmd/wrench "
+        "(docs/ros2.md)"
+        for n in opts.ros2_front
+    ]
+    return "; ".join(parts)
 
 
 def run_roster(sc: Scenario, opts: RunOptions) -> Roster:

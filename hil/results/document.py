@@ -221,7 +221,12 @@ def incomplete_document(
         return doc
     checked = check_statuses(partial.statuses, partial.retired_statuses)
     services = []
-    for name in SERVICES:
+    names = SERVICES
+    if sc.is_fleet:  # every member, by its run-wide name (plant@auv2)
+        from hil.harness.roster import Roster
+
+        names = Roster(sc.fleet.shared_id, sc.vehicle_ids).names
+    for name in names:
         st = checked.final.get(name, {})
         services.append(
             {

@@ -22,14 +22,15 @@ cap of slant height ``d_C``), the same test the modem applies.
 
 Time alignment
 --------------
-Vehicles' records may have different sample times (one vehicle's record may have a hole, or
-gap rows with NaN positions). :func:`separation_series` does not interpolate: it keeps the
-*common grid*, the time stamps (rounded to 1e-6 s) at which every vehicle has a finite sample,
-and measures the separation there from each vehicle's own sample. Time weights on that grid are
-a zero-order hold, as in :mod:`hil.results.metrics`: the value at ``t[i]`` holds on
-``[t[i], t[i+1])`` (left-rectangle weights, the last sample carries none). A hole in the common
-grid is therefore bridged by the sample before it; :func:`fleet_block` says so in its
-``notes`` when the grid has steps longer than 1.5 of its median step.
+Vehicles' records may have different sample times: in realtime each plant keeps its own phase,
+and a record may have gap rows with NaN positions. :func:`separation_series` does not
+interpolate: on the *common grid* (every vehicle's time stamps, rounded to 1e-6 s, while every
+vehicle has a sample) each vehicle stands at its last sample, as long as that is at most
+:data:`HOLD_STEPS` of its own median steps old; in lockstep every vehicle is stamped on the
+same ticks and the grid is those ticks. Time weights on that grid are a zero-order hold, as in
+:mod:`hil.results.metrics`: the value at ``t[i]`` holds on ``[t[i], t[i+1])`` (left-rectangle
+weights, the last sample carries none). A hole in the common grid (a vehicle silent for longer)
+is therefore bridged by the sample before it; :func:`fleet_block` says so in its ``notes``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ Track: TypeAlias = tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike, npt.ArrayL
 
 Separation: TypeAlias = tuple[Arr, Arr, list[tuple[str, str]]]
 """What :func:`separation_series` returns: ``(t (m,), d_min (m,), pair_names (m))``."""
+
+HOLD_STEPS = 3
+"""A vehicle's last sample stands for it on the common grid while it is at most this many of
+its median sample steps old (a realtime step may be late under load; as hil/results/series.py
+allows 3 periods); beyond it, the times are left out (a hole)."""
 
 TIME_RESOLUTION_S = 1e-6
 """Time stamps of different vehicles are the same instant when they agree to this, s."""
@@ -162,8 +168,11 @@ def separation_series(tracks: Mapping[str, Track]) -> Separation:
     Returns
     -------
     t : ndarray, shape (m,)
-        The common grid, s, increasing: the time stamps, rounded to 1e-6 s, at which every
-        vehicle has a finite sample (zero-order hold on this grid; no interpolation).
+        The common grid, s, increasing: every vehicle's time stamps (rounded to 1e-6 s) from
+        the latest first sample to the earliest last one, at which every vehicle's latest
+        sample (zero-order hold, no interpolation) is fresh: at most :data:`HOLD_STEPS` of
+        its own median sample step old. In lockstep every vehicle is stamped on the same
+        ticks and this is their common stamps; in realtime each plant keeps its own phase.
     d_min : ndarray, shape (m,)
         The smallest 3-D distance between two vehicles at each ``t``, m.
     pair_names : list of (str, str), length m
@@ -182,19 +191,40 @@ def separation_series(tracks: Mapping[str, Track]) -> Separation:
     empty: Separation = (np.zeros(0), np.zeros(0), [])
     if len(ids) < 2:
         return empty
-    common = parsed[ids[0]][0]
-    for vid in ids[1:]:
-        common = np.intersect1d(common, parsed[vid][0], assume_unique=True)
+    if any(k.size == 0 for k, _ in parsed.values()):
+        return empty
+    lo = max(int(k[0]) for k, _ in parsed.values())
+    hi = min(int(k[-1]) for k, _ in parsed.values())
+    union = np.unique(np.concatenate([k for k, _ in parsed.values()]))
+    grid = union[(union >= lo) & (union <= hi)]
+    fresh = np.ones(grid.size, dtype=bool)
+    held = []
+    for k, p in (parsed[v] for v in ids):
+        i = np.searchsorted(k, grid, side="right") - 1  # its last sample at or before t
+        step = int(np.median(np.diff(k))) if k.size > 1 else 0
+        fresh &= grid - k[i] <= HOLD_STEPS * step
+        held.append(p[i])
+    common = grid[fresh]
     if common.size == 0:
         return empty
     # Positions of every vehicle on the common grid, shape (v, m, 3).
-    pos = np.stack([p[np.searchsorted(k, common)] for k, p in (parsed[v] for v in ids)])
+    pos = np.stack([h[fresh] for h in held])
     pairs = [(a, b) for a in range(len(ids)) for b in range(a + 1, len(ids))]
     dist = np.stack([np.linalg.norm(pos[a] - pos[b], axis=1) for a, b in pairs])  # (p, m)
     which = np.argmin(dist, axis=0)
     d_min = dist[which, np.arange(common.size)]
     names = [(ids[pairs[i][0]], ids[pairs[i][1]]) for i in which]
     return common.astype(float) * TIME_RESOLUTION_S, d_min, names
+
+
+def _median_step_s(tracks: Mapping[str, Track]) -> float:
+    """The largest of the vehicles' median sample steps, s (0 without two samples)."""
+    steps = [
+        float(np.median(np.diff(np.asarray(tr[0], dtype=float))))
+        for tr in tracks.values()
+        if np.asarray(tr[0]).size > 1
+    ]
+    return max(steps, default=0.0)
 
 
 def _weights(t: Arr) -> Arr:
@@ -350,7 +380,7 @@ def fleet_block(
         below = time_below_limit(t, d_min, separation_limit_m)
         if t.size > 2:
             step = np.diff(t)
-            long = step > 1.5 * float(np.median(step))
+            long = step > HOLD_STEPS * _median_step_s(tracks)
             if np.any(long):
                 notes.append(
                     f"the common time grid has {int(long.sum())} hole(s), "

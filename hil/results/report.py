@@ -26,7 +26,9 @@ from typing import Any
 from hil.harness.run_record import RECORDED, RunRecord
 from hil.harness.scenario import Scenario, load_scenario
 from hil.observe.mcap import Recording, load_json_meta, read_mcap
+from hil.observe.wire import split_key
 from shared.config import from_mapping
+from shared.names import SHARED_TOPICS, member_id
 from shared.protocol import TOPICS, DecodeError, decode
 
 
@@ -68,9 +70,13 @@ def recorded_clock(rec: Recording) -> str:
     return "realtime"
 
 
-def decode_recorded(rec: Recording) -> tuple[dict[str, list[Any]], int]:
+def decode_recorded(
+    rec: Recording, vehicle: str | None = None, shared_id: str = ""
+) -> tuple[dict[str, list[Any]], int]:
     """The harness's topics of ``rec`` decoded, per topic name, in recorded order (as the
-    launcher collects them), and the number of payloads that did not decode."""
+    launcher collects them), and the number of payloads that did not decode. With
+    ``vehicle`` (a fleet's, docs/fleet.md), only that vehicle's keys and the shared ship's
+    (under ``shared_id``)."""
     suffix_to_name = {TOPICS[n].suffix: n for n in RECORDED}
     messages: dict[str, list[Any]] = {n: [] for n in RECORDED}
     bad = 0
@@ -78,6 +84,10 @@ def decode_recorded(rec: Recording) -> tuple[dict[str, list[Any]], int]:
         name = suffix_to_name.get(m.suffix)
         if name is None:
             continue
+        if vehicle is not None:
+            where = split_key(m.key)[1]
+            if where != (shared_id if name in SHARED_TOPICS else vehicle):
+                continue
         try:
             messages[name].append(decode(m.data, TOPICS[name].message))
         except DecodeError:
@@ -88,16 +98,29 @@ def decode_recorded(rec: Recording) -> tuple[dict[str, list[Any]], int]:
 def record_from_recording(sc: Scenario, rec: Recording) -> tuple[RunRecord, int]:
     """A :class:`RunRecord` holding what ``rec`` recorded. Service counters come from the
     recording itself (messages per publisher); pids and received counts are unknown (0)."""
-    messages, bad = decode_recorded(rec)
+    messages: dict[str, list[Any]] = {}
+    per_vehicle: dict[str, dict[str, list[Any]]] = {}
+    if sc.is_fleet:  # each vehicle's record: its keys and the shared ship's
+        bad = 0
+        for vid in sc.vehicle_ids:
+            per_vehicle[vid], n_bad = decode_recorded(rec, vid, sc.fleet.shared_id)
+            bad += n_bad
+    else:
+        messages, bad = decode_recorded(rec)
     published: Counter[str] = Counter()
     for m in rec.messages:
         topic = next((t for t in TOPICS.values() if t.suffix == m.suffix), None)
         if topic is not None:
-            published[topic.publisher] += 1
+            # A fleet's counts per member (plant@auv2), as its statuses are keyed.
+            who = topic.publisher
+            if sc.is_fleet:
+                who = member_id(who, split_key(m.key)[1], sc.fleet.shared_id)
+            published[who] += 1
     statuses = {name: {"published": n} for name, n in published.items()}
     log_ns = [m.log_time_ns for m in rec.messages]
     wall_s = (max(log_ns) - min(log_ns)) / 1e9 if log_ns else 0.0
-    ts = [m.t_s for m in messages["auv_truth"]]
+    first = messages or next(iter(per_vehicle.values()))
+    ts = [m.t_s for m in first["auv_truth"]]
     stored = load_json_meta(rec, "scenario")
     sim_s = sc.duration_s if isinstance(stored, dict) else (max(ts) - min(ts) if ts else 0.0)
     return (
@@ -110,6 +133,7 @@ def record_from_recording(sc: Scenario, rec: Recording) -> tuple[RunRecord, int]
             ticks=len(ts),
             router_locator=rec.run.get("locator", ""),
             rejected_by_harness=bad,
+            vehicle_messages=per_vehicle,
         ),
         bad,
     )
@@ -131,17 +155,26 @@ def report(path: Path, out_dir: Path, scenario: str | None = None) -> tuple[dict
         raise ReportError(f"{path}: not a readable MCAP recording ({exc})") from None
     sc, where = scenario_for(rec, path, scenario)
     run_rec, _bad = record_from_recording(sc, rec)
-    if not run_rec.messages["auv_truth"]:
+    states = (
+        [m for v in run_rec.vehicle_messages.values() for m in v["auv_truth"]]
+        if sc.is_fleet
+        else run_rec.messages["auv_truth"]
+    )
+    if not states:
         present = ", ".join(rec.suffixes()[:12]) or "nothing"
         raise ReportError(
             f"{path}: no {TOPICS['auv_truth'].suffix} message was recorded "
             f"(the recording holds {present}); nothing to evaluate"
         )
     extra: dict[str, Any] = {"report_of": str(path), "scenario_from": where, "undecodable": _bad}
-    start_s = min(m.t_s for m in run_rec.messages["auv_truth"])  # realtime: arrival order
+    start_s = min(m.t_s for m in states)  # realtime: arrival order
     notes = late_start_notes(sc, start_s)
     if notes:
         extra.update(recording_starts_s=start_s, late_start_notes=notes)
+    if sc.is_fleet:
+        from hil.results.fleet_document import write_fleet_results
+
+        return write_fleet_results(sc, run_rec, out_dir, extra=extra), where
     return write_results(sc, run_rec, out_dir, extra=extra), where
 
 

@@ -141,7 +141,7 @@ def _execute_fleet(
         doc = write_fleet_results(sc, rec, opts.out_dir, extra={"secure": opts.secure})
     except BaseException as exc:  # cut short: say so, then go on failing
         reason = cut_short_reason(exc)
-        dump_json(opts.out_dir / "metrics.json", incomplete_document(sc, reason, None))
+        dump_json(opts.out_dir / "metrics.json", incomplete_document(sc, reason, partial_of(exc)))
         mark_run_json(opts.out_dir, False, reason)
         raise
     mark_run_json(opts.out_dir, doc["complete"], doc["reason"])
