@@ -21,6 +21,7 @@ from pathlib import Path
 import zenoh
 
 from shared.bus import BusConfig, zenoh_config
+from shared.names import SERVICES, SHARED_SERVICES
 from shared.security import SecurityConfig, as_tls
 
 
@@ -38,10 +39,23 @@ class Target:
     clock: str | None = None
     run_dir: Path | None = None
     security: SecurityConfig | None = None
+    # A fleet run (docs/fleet.md, run.json's "vehicles"): its vehicles and its shared id.
+    fleet: tuple[str, ...] = ()
+    shared_id: str = ""
 
     @property
     def base(self) -> str:
         return f"{self.prefix}/{self.vehicle}"
+
+    @property
+    def services_here(self) -> tuple[str, ...]:
+        """The services whose keys are under :attr:`vehicle`: all seven for one vehicle; in
+        a fleet the shared ship under the shared id, a vehicle's own six under its id."""
+        if not self.fleet:
+            return SERVICES
+        if self.vehicle == self.shared_id:
+            return SHARED_SERVICES
+        return tuple(s for s in SERVICES if s not in SHARED_SERVICES)
 
 
 def read_run_json(run_dir: Path) -> dict[str, object]:
@@ -90,6 +104,7 @@ def resolve_target(args: argparse.Namespace, identity: str = "monitor") -> Targe
     for a secure run ``--keys``/``--identity``; ``identity`` is the tool's default)."""
     connect = tuple(args.connect or ())
     prefix, vehicle, clock = "hil", "auv1", None
+    fleet: tuple[str, ...] = ()
     run_dir = getattr(args, "run", None)
     info: dict[str, object] = {}
     if run_dir is not None:
@@ -98,6 +113,8 @@ def resolve_target(args: argparse.Namespace, identity: str = "monitor") -> Targe
         prefix = str(info.get("prefix") or prefix)
         vehicle = str(info.get("vehicle") or vehicle)
         clock = str(info["clock"]) if info.get("clock") else None
+        vehicles = info.get("vehicles")
+        fleet = tuple(str(v) for v in vehicles) if isinstance(vehicles, list) else ()
     if not connect:
         raise JoinError("say which run: --run OUT (a running `hil run --out OUT`) or --connect")
     security = target_security(
@@ -112,6 +129,8 @@ def resolve_target(args: argparse.Namespace, identity: str = "monitor") -> Targe
         clock=clock,
         run_dir=run_dir,
         security=security,
+        fleet=fleet,
+        shared_id=vehicle if fleet else "",
     )
 
 

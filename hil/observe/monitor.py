@@ -31,7 +31,6 @@ from hil.harness.join import Target
 from hil.harness.status import MAX_TEXT, check_status
 from hil.observe.wire import header_seq, header_time_s, message_class_for, split_key
 from shared.bus import query_json
-from shared.names import SERVICES
 from shared.protocol import TOPICS, DecodeError, Message, decode
 
 EPOCH_TOLERANCE_S = 0.2
@@ -211,7 +210,7 @@ class Monitor:
             "vehicle": self.target.vehicle,
             "listened_s": now - self.t0,
             "alive": alive,
-            "missing": [s for s in SERVICES if s not in alive],
+            "missing": [s for s in self.target.services_here if s not in alive],
             "topics": rows,
         }
 

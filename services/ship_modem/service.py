@@ -117,16 +117,9 @@ class ShipModemService(Service[ShipModemConfig]):
                 self.counts["manifests_off_slot"] += 1
                 return
             rx.on_manifest(
-                msg.transfer_id,
-                msg.kind,
-                bool(msg.closed),
-                msg.frame_bytes,
-                msg.size_bytes,
-                msg.seed,
-                msg.t_open_s,
-                msg.sha256,
-                msg.t_s + t_off,
-            )
+                msg.transfer_id, msg.kind, bool(msg.closed), msg.frame_bytes, msg.size_bytes,
+                msg.seed, msg.t_open_s, msg.sha256, msg.t_s + t_off,
+            )  # fmt: skip
 
     def step(self, t_s: float, k: int) -> None:
         rx = self.rx
@@ -164,5 +157,7 @@ class ShipModemService(Service[ShipModemConfig]):
         if self.rx is None:
             return {"offload": None}
         return {
-            "offload": {**self.rx.counts, **self.counts, "journal_notes": list(self.journal_notes)}
+            "offload": {
+                **self.rx.counts, **self.counts, "journal_notes": list(self.journal_notes)
+            }
         }
