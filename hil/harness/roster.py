@@ -56,8 +56,6 @@ class Roster:
             for s in SERVICES:
                 if s not in SHARED_SERVICES:
                     out.append(Member(member_id(s, v, self.shared_id), s, v))
-        if not self.is_fleet:  # SERVICES order, as a one-vehicle run always had it
-            out.sort(key=lambda m: SERVICES.index(m.service))
         return tuple(out)
 
     @property

@@ -23,7 +23,7 @@ from typing import Any
 from hil.harness.options import ROS2_OBSERVER, RunError, RunOptions
 from hil.harness.roster import Roster
 from hil.harness.run_dir import log_tail
-from hil.harness.scenario import Scenario, member_config, normalize_groups, service_config
+from hil.harness.scenario import Scenario, member_config, normalize_groups
 from shared.bus import BusConfig
 from shared.config import to_mapping
 from shared.names import SERVICES, SHARED_SERVICES
@@ -187,10 +187,8 @@ class Spawner:
         return self.identity(bus, name)
 
     def service_config(self, name: str) -> Any:
-        journal = (self.opts.out_dir / "offload").resolve()
-        if not self.roster.is_fleet:
-            return service_config(self.sc, name, journal)
         m = self.roster.member(name)
+        journal = (self.opts.out_dir / "offload").resolve()
         return member_config(self.sc, m.service, m.vehicle, journal)
 
     def faults_of(self, name: str) -> Any:
@@ -238,17 +236,17 @@ class Spawner:
         log_dir = self.opts.out_dir / "logs"
         cfg_dir.mkdir(parents=True, exist_ok=True)
         log_dir.mkdir(parents=True, exist_ok=True)
+        runtime = RuntimeConfig(
+            clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
+        )
         for m in self.roster.members:
             name = m.name
-            runtime = RuntimeConfig(
-                clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
-            )
             path = cfg_dir / f"{name}.json"
             self._write_config(path, name, self.service_config(name), runtime)
             if name in self.opts.external or any(name in g for g in self.groups):
                 continue
             if name in self.opts.ros2_front:
-                self._spawn_ros2(name, ["--front", name], cfg_dir, log_dir, epoch)
+                self._spawn_ros2(name, ["--front", name], cfg_dir, log_dir, runtime)
                 continue
             self.procs[name] = self._popen(
                 [f"services.{m.service}", "--config", str(path)], log_dir / f"{name}.log", "wb"
@@ -256,19 +254,16 @@ class Spawner:
         for group in self.groups:
             self._spawn_group(group, cfg_dir, log_dir)
         if self.opts.ros2_observer:
-            self._spawn_ros2(ROS2_OBSERVER, [], cfg_dir, log_dir, epoch)
+            self._spawn_ros2(ROS2_OBSERVER, [], cfg_dir, log_dir, runtime)
 
     def _spawn_ros2(
-        self, name: str, front: list[str], cfg_dir: Path, log_dir: Path, epoch: float
+        self, name: str, front: list[str], cfg_dir: Path, log_dir: Path, runtime: RuntimeConfig
     ) -> None:
         """The ROS 2 bridge (services/ros2) as ``name``, with its own config file
         (``config/ros2-NAME.json``; ``config/NAME.json`` keeps the project's service config,
         as for an external device)."""
         from services.ros2.config import Ros2Config
 
-        runtime = RuntimeConfig(
-            clock=self.sc.clock, dt_s=self.sc.dt_s, epoch_monotonic=epoch, seed=self.sc.seed
-        )
         path = cfg_dir / f"ros2-{name}.json"
         self._write_config(path, name, Ros2Config(), runtime)
         self.procs[name] = self._popen(

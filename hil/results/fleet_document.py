@@ -90,7 +90,7 @@ def fleet_document(
         doc["depth_m"] = vsc.plant.depth_m
         vehicles[vid] = doc
         series[vid] = s
-    depths = {vid: sc.for_vehicle(vid).plant.depth_m for vid in sc.vehicle_ids}
+    depths = {vid: float(d["depth_m"]) for vid, d in vehicles.items()}
     fleet = fleet_block(
         vehicles,
         tracks_from_series(series, depths),
@@ -125,7 +125,7 @@ def write_fleet_results(
     doc.update(extra or {})
     dump_json(out_dir / "metrics.json", doc)
     write_fleet_series_csv(out_dir / "series.csv", series)
-    depths = {vid: sc.for_vehicle(vid).plant.depth_m for vid in sc.vehicle_ids}
+    depths = {vid: float(doc["vehicles"][vid]["depth_m"]) for vid in series}
     first = next(iter(series.values()))
     ship_xy = list(zip(first["ship_x_m"], first["ship_y_m"], strict=True))
     fleet_figure(

@@ -266,23 +266,20 @@ class _Runner:
         point_file = self.out / "points" / f"{p.label}.json"
         mapping = to_mapping(p.scenario)
         point_file.write_text(json.dumps(mapping, indent=1), encoding="utf-8")
-        metrics_path = run_dir / "metrics.json"
         t0 = time.monotonic()
-        reused = False
-        if metrics_path.exists() and _same_scenario(run_dir / "scenario.json", mapping):
-            reused = True
-            status = "ok"
+        doc: dict[str, Any] = {}
+        kept = finished_run(self.out, p)
+        reused = kept is not None
+        if kept is not None:
+            doc, status = kept, kept_status(kept)
         else:
             extra = self.layout(p.scenario) if self.layout is not None else []
             status = self._launch(point_file, run_dir, f"sweep{index}", extra)
-        doc: dict[str, Any] = {}
-        if status == "ok":
-            try:
-                doc = json.loads(metrics_path.read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                status = "no metrics.json"
-        if reused:
-            status = kept_status(doc)
+            if status == "ok":
+                try:
+                    doc = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+                except (OSError, ValueError):
+                    status = "no metrics.json"
         with self.lock:
             self.done += 1
             if self.progress:

@@ -119,12 +119,7 @@ class ModemService(Service[ModemConfig]):
             self.credit_bits = 0.0
         if self.offload is not None:
             gap = float(root_gap_per_s(link.p_r_w, self.optical))
-            frames = (
-                self.offload.step(t_s, k, period_s, gap)
-                if self.cfg.slots.count == 1
-                else self.offload.step(t_s, k, period_s, gap, owned=owned)
-            )
-            for topic, msg in frames:
+            for topic, msg in self.offload.step(t_s, k, period_s, gap, owned=owned):
                 self.out.publish(topic, msg)
         self.out.publish(
             "link",
