@@ -202,6 +202,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     c.insert_json5("adminspace/enabled", "true")
     c.insert_json5("open/return_conditions/connect_scouted", "false")
+    # A router's open otherwise waits its scouting delay (500 ms, measured with zenoh 1.10) for
+    # a multicast scouting that is off: half a second of every run's start-up.
+    c.insert_json5("scouting/delay", "0")
     # A silent peer is dropped after lease_s (the launcher sets its stall limit): a 1 s lease
     # dropped a service stopped or starved for longer, with the messages queued for it.
     c.insert_json5("transport/link/tx/lease", str(round(cfg.lease_s * 1000)))

@@ -298,7 +298,10 @@ class Run:
                 assert p.proc.poll() is None, f"{name} exited: {p.stderr()}"
             if time.monotonic() > deadline:
                 missing = [r for r, s in self.seen.items() if want not in s]
-                raise TimeoutError(f"{small!r} did not reach {missing} in {timeout_s:g} s")
+                logs = "".join(
+                    f"\n--- {n} stderr:\n{self.procs[n].stderr()}" for n in (*missing, "service")
+                )
+                raise TimeoutError(f"{small!r} did not reach {missing} in {timeout_s:g} s{logs}")
             got = self._take(0.2)
             if got is not None:
                 self._note(*got)
@@ -363,6 +366,11 @@ def test_handler_output_of_megabytes_arrives_and_receiving_goes_on(
 
 
 def main(argv: list[str]) -> None:
+    import zenoh
+
+    # Zenoh's own warnings (a link closed on a blocked put, a dropped message) go to the role's
+    # stderr file, which a failure quotes.
+    zenoh.init_log_from_env_or("warn")
     role, args = argv[0], argv[1:]
     if role == "router":
         role_router()

@@ -89,12 +89,10 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
-import osqp
-import scipy.linalg
 
 from services.controller.pd import PDGains, pd_control
 from services.controller.qp import NU, NX, SparseQP
@@ -102,11 +100,16 @@ from shared.config import require
 from shared.geometry import FloatArray
 from shared.vehicle import VehicleParams
 
+if TYPE_CHECKING:
+    import osqp
+
+# osqp (with scipy.sparse) and scipy.linalg are imported where the MPC first uses them, not
+# here: the harness and a PD controller import this module for its config only, and the two
+# cost ~0.4 s of every such process's start-up.
+
 _EYE = np.eye(NX)
 _EYE.setflags(write=False)
 
-_OK_STATUSES = (osqp.SolverStatus.OSQP_SOLVED.value,)
-_INACCURATE_STATUS = osqp.SolverStatus.OSQP_SOLVED_INACCURATE.value
 
 
 @dataclass(frozen=True)
@@ -427,6 +430,8 @@ def _discretise(
     aug[:NX, :NX] = jac
     aug[:NX, NX : NX + NU] = bmat
     aug[:NX, -1] = c
+    import scipy.linalg
+
     e = scipy.linalg.expm(aug * ts_s)
     return e[:NX, :NX], e[:NX, NX : NX + NU], e[:NX, -1]
 
@@ -546,6 +551,10 @@ class AdaptiveMPC:
         if cfg.time_limit_s > 0.0:
             settings["time_limit"] = cfg.time_limit_s
         qp = self._qp
+        import osqp
+
+        self._ok_statuses = (osqp.SolverStatus.OSQP_SOLVED.value,)
+        self._inaccurate_status = osqp.SolverStatus.OSQP_SOLVED_INACCURATE.value
         solver = osqp.OSQP()
         solver.setup(p_mat, qp.q_vec, a_mat, qp.lower, qp.upper, **settings)
         return solver
@@ -763,8 +772,8 @@ class AdaptiveMPC:
         self._fill(e, n, psi, w)
         res = self._solve()
         info = res.info
-        accepted = info.status_val in _OK_STATUSES or (
-            self.cfg.accept_inaccurate and info.status_val == _INACCURATE_STATUS
+        accepted = info.status_val in self._ok_statuses or (
+            self.cfg.accept_inaccurate and info.status_val == self._inaccurate_status
         )
         x = res.x
         if accepted and x is not None and bool(np.all(np.isfinite(x))):

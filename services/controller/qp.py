@@ -14,12 +14,15 @@ them through :meth:`SparseQP.write_model`, :meth:`SparseQP.write_cost`,
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-import scipy.sparse as sp
 
 from shared.geometry import FloatArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 NX = 6
 """State size: ``s = [eta_err (3), nu (3)]``."""
@@ -55,6 +58,8 @@ def _csc_with_map(
     """CSC pattern of the given (unique) entries and, per entry, its index in ``data``."""
     n = rows.size
     marker = np.arange(1, n + 1, dtype=np.float64)
+    import scipy.sparse as sp  # with the solver, not at import (services/controller/mpc.py)
+
     mat = sp.coo_matrix((marker, (rows, cols)), shape=shape).tocsc()
     mat.sort_indices()
     if mat.nnz != n:

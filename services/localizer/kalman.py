@@ -18,12 +18,15 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 from shared.config import require
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
 
 
 @dataclass(frozen=True)
@@ -219,8 +222,12 @@ class RelativeKalman:
     _H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
     def __init__(self, cfg: KalmanConfig) -> None:
+        # Imported here, not at the top: filterpy's package imports scipy.stats (~0.6 s of
+        # start-up), which the harness and a localizer without smoothing never need.
+        from filterpy.kalman import KalmanFilter
+
         self._cfg = cfg
-        self._kf = KalmanFilter(dim_x=4, dim_z=2)
+        self._kf: KalmanFilter = KalmanFilter(dim_x=4, dim_z=2)
         self._kf.H = self._H.copy()
         self._t_s = 0.0
         self._initialized = False

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import brentq
-from scipy.special import erfc, erfcinv
 
 from shared.config import require
 
@@ -306,6 +306,15 @@ def received_power_dbw(
         return 10.0 * np.log10(p) + np.asarray(xi_db, dtype=float)  # eq (10)
 
 
+def _brentq(f: Callable[[float], float], a: float, b: float, **kw: Any) -> float:
+    """:func:`scipy.optimize.brentq`, imported at first use: scipy.optimize costs ~0.4 s of
+    start-up, and the harness imports this module for the config and the link model's closed
+    forms without solving anything. (``scipy.special`` likewise, where it is used.)"""
+    from scipy.optimize import brentq
+
+    return float(brentq(f, a, b, **kw))
+
+
 # --------------------------------------------------------------------------------------------
 # Bit-rate model (DESIGN.md; not given in the paper)
 # --------------------------------------------------------------------------------------------
@@ -314,6 +323,8 @@ def received_power_dbw(
 def q_factor(ber: float) -> float:
     """OOK Q factor for a bit error rate: ``Q = sqrt(2) erfcinv(2 BER)`` (3.719 for 1e-4)."""
     require(0.0 < ber < 0.5, "ber", "must be in (0, 0.5)")
+    from scipy.special import erfcinv  # at first use (see _brentq)
+
     return math.sqrt(2.0) * float(erfcinv(2.0 * ber))
 
 
@@ -430,7 +441,7 @@ def _calibrate_cached(cfg: OpticalLinkConfig) -> float:
     hi = 1.0
     while excess(hi) > 0.0:
         hi *= 4.0
-    return float(brentq(excess, 0.0, hi, xtol=1e-14, rtol=1e-13, maxiter=200))
+    return float(_brentq(excess, 0.0, hi, xtol=1e-14, rtol=1e-13, maxiter=200))
 
 
 def calibrate_background_radiance(cfg: OpticalLinkConfig) -> float:
@@ -572,7 +583,7 @@ def solve_cone(cfg: OpticalLinkConfig) -> Cone:
         raise ValueError("target_bitrate_bps: not reachable even at 1 mm on axis")
     while excess(hi) > 0.0:
         hi *= 2.0
-    d_c = float(brentq(excess, lo, hi, xtol=1e-12, rtol=1e-13, maxiter=200))
+    d_c = float(_brentq(excess, lo, hi, xtol=1e-12, rtol=1e-13, maxiter=200))
     return Cone(d_c_m=d_c, half_angle_rad=cfg.psi_c_rad)
 
 
@@ -772,6 +783,8 @@ def line_ber(root_gap: ArrayLike, line_rate_bps: ArrayLike) -> FloatArray:
         BER in (0, 0.5]; 0.5 without signal. At ``B`` = :func:`bitrate_bps` it is ``cfg.ber``.
     """
     q = np.asarray(root_gap, dtype=float) / np.sqrt(np.asarray(line_rate_bps, dtype=float))
+    from scipy.special import erfc  # at first use (see _brentq)
+
     return np.asarray(0.5 * erfc(q / math.sqrt(2.0)), dtype=float)
 
 

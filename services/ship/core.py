@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.interpolate import BPoly
 
 from shared.config import require
 from shared.geometry import FloatArray, wrap_angle
@@ -138,6 +137,8 @@ class BezierPath:
         self._end = pts[-1].copy()
         self._degree = pts.shape[0] - 1
         # Bernstein coefficients on the single interval [0, T] of time: shape (n + 1, 1, 2).
+        from scipy.interpolate import BPoly  # ~0.4 s of start-up: only when a path is made
+
         self._pos = BPoly(pts[:, np.newaxis, :], np.array([0.0, self._duration_s]))
         # Derivatives up to the degree, for the limit tangent where the velocity vanishes.
         self._derivs = [self._pos.derivative(k) for k in range(1, max(self._degree, 1) + 1)]
