@@ -21,9 +21,15 @@ $(VENV)/.extras: $(BIN)/hil
 run: $(BIN)/hil  ## the default emulation: nominal scenario, PD, lockstep, embedded Zenoh router
 	$(BIN)/hil run nominal --out runs/nominal
 
+# Two pytest workers (pytest-xdist), each test file on one of them (--dist loadscope; the
+# files that share a session fixture together, tests/conftest.py): on 2 cores the suite's
+# realtime waits and start-ups overlap (31 -> 18 min under ../shared/tools/busy). One worker:
+# `make test TEST_WORKERS=0`.
+TEST_WORKERS ?= 2
+
 test: $(BIN)/hil $(VENV)/.extras  ## the import contracts (docs/architecture.md), then every test
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(if $(filter 0,$(TEST_WORKERS)),-p no:xdist,-n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder)
 
 lint: $(BIN)/hil
 	$(BIN)/ruff check shared services hil tests examples scripts

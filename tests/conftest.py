@@ -195,7 +195,7 @@ class FakeBus:
         pass
 
 
-# -- pytest-xdist, opt-in: `pytest -n 2 --dist loadscope --no-loadscope-reorder` ---------------
+# -- pytest-xdist, as `make test` runs it: `-n 2 --dist loadscope --no-loadscope-reorder` ----------
 SHARED_SCOPES = {
     # nominal_cli_run (session): the 100 s `hil run nominal` both judge, started once.
     "tests/test_behaviour_digests.py": "nominal_cli_run",

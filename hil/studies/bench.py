@@ -5,6 +5,9 @@ the numbers reached):
 
 * ``inproc_wall_s``: the 100 s nominal scenario (PD) with every service's code in this process
   and no messaging (:mod:`hil.harness.inproc`): the compute floor;
+* ``run_fixed_s_separate``, ``run_fixed_s_all``: what a run costs whatever its length, the
+  wall time of ``hil run nominal --duration 0.1`` from the command to its exit, separate
+  processes and ``--group all`` (median of three; one with ``--quick``);
 * ``rtf_lockstep_pd``, ``rtf_lockstep_mpc``: simulated seconds per wall second of the same
   scenario as separate processes over Zenoh in lockstep, and ``overhead_ratio`` (PD wall time over
   the in-process wall time); ``cpu_s_per_sim_s`` (and ``_mpc``): each process's CPU seconds
@@ -138,6 +141,8 @@ CONTEXT_KEYS = (
     "e2e_bare_ms_max",
     "ring_bare_ms_per_tick",
     "rtf_ring_bare",
+    "run_fixed_s_separate",
+    "run_fixed_s_all",
 )
 """Floors measured in the same run, printed under the targets in the table."""
 
@@ -507,6 +512,7 @@ def measure(quick: bool, out_dir: Path, progress: bool = True) -> dict[str, Any]
     out_dir.mkdir(parents=True, exist_ok=True)
 
     _measure_inproc(doc, lockstep_s, progress)
+    _measure_fixed_cost(doc, 1 if quick else 3, out_dir, progress)
     laws: tuple[Literal["pd", "mpc"], ...] = ("pd", "mpc")
     for law in laws:
         _measure_lockstep(doc, law, lockstep_s, out_dir, progress)
@@ -548,6 +554,32 @@ def _measure_inproc(doc: dict[str, Any], lockstep_s: float, progress: bool) -> N
     doc["inproc_ticks"] = ref.ticks
     doc["sim_s_inproc"] = ref.sim_s
     doc["inproc_cpu_us_per_tick"] = {k: round(v / ref.ticks * 1e6, 1) for k, v in ref.cpu_s.items()}
+
+
+def _measure_fixed_cost(doc: dict[str, Any], reps: int, out_dir: Path, progress: bool) -> None:
+    """What every run costs whatever its length: the wall time of ``hil run nominal --duration
+    0.1`` from the command to its exit (imports, the router, the services' start-up, the
+    mesh, shut-down, results and figure), median of ``reps``, separate processes and
+    ``--group all`` (``run_fixed_s_*``). Short runs, sweeps and the test suite pay it per run."""
+    walls: dict[str, list[float]] = {"separate": [], "all": []}
+    for i in range(reps):
+        for layout, extra in (("separate", ()), ("all", ("--group", "all"))):
+            _progress(progress, f"a run's fixed cost, {layout} ({i + 1}/{reps}) ...")
+            out = out_dir / f"fixed-{layout}-{i}"
+            cmd = [sys.executable, "-m", "hil", "run", "nominal", "--duration", "0.1"]
+            t0 = time.monotonic()
+            proc = subprocess.run(
+                [*cmd, "--quiet", "--out", str(out), *extra],
+                capture_output=True,
+                text=True,
+                timeout=300,
+                check=False,
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"hil run for the fixed cost failed: {proc.stderr[-1000:]}")
+            walls[layout].append(time.monotonic() - t0)
+    for layout, w in walls.items():
+        doc[f"run_fixed_s_{layout}"] = float(np.median(w))
 
 
 def _measure_lockstep(
