@@ -111,7 +111,6 @@ _EYE = np.eye(NX)
 _EYE.setflags(write=False)
 
 
-
 @dataclass(frozen=True)
 class MPCConfig:
     """Configuration of :class:`AdaptiveMPC` (eq 17's horizons, weights and bounds).
