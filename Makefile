@@ -23,7 +23,7 @@ run: $(BIN)/hil  ## the default emulation: nominal scenario, PD, lockstep, embed
 
 # Two pytest workers (pytest-xdist), each test file on one of them (--dist loadscope; the
 # files that share a session fixture together, tests/conftest.py): on 2 cores the suite's
-# realtime waits and start-ups overlap (31 -> 15-18 min under ../shared/tools/busy). One worker:
+# realtime waits and start-ups overlap (31 -> 13-18 min under ../shared/tools/busy). One worker:
 # `make test TEST_WORKERS=0`.
 TEST_WORKERS ?= 2
 
