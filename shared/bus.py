@@ -576,19 +576,22 @@ class Bus:
             )
 
     def close(self) -> None:
-        """Undeclare everything and close the session."""
-        if self._token is not None:
-            self._token.undeclare()
-        for q in self._queryables:
-            q.undeclare()
-        for s in self._subs:
-            s.undeclare()
-        for p in self._publishers.values():
-            p.undeclare()
-        for rp in self._raw_publishers.values():
-            rp.undeclare()
-        if self._own_session:
-            self.session.close()
+        """Undeclare everything and close the session (closed even when an undeclare is cut
+        short: an open session's callback threads would hold the process at exit)."""
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            for q in self._queryables:
+                q.undeclare()
+            for s in self._subs:
+                s.undeclare()
+            for p in self._publishers.values():
+                p.undeclare()
+            for rp in self._raw_publishers.values():
+                rp.undeclare()
+        finally:
+            if self._own_session:
+                self.session.close()
 
 
 def watch_run_end(

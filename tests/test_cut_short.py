@@ -137,3 +137,66 @@ def test_a_run_cut_short_keeps_its_untrusted_counts(tmp_path: Path, no_orphans: 
     plant_readers = [s for s in services if s["name"] in ("acquisition", "localizer")]
     assert all(s["reject_reasons"].get("unattributed", 0) == 3 for s in plant_readers), services
     assert "faults" in m
+
+
+def test_only_the_first_stop_signal_raises() -> None:
+    from hil.commands.run import Terminated, _StopOnce
+
+    stop = _StopOnce()
+    with pytest.raises(Terminated):
+        stop(signal.SIGTERM, None)
+    stop(signal.SIGINT, None)  # the clean-up is on its way: not cut short
+    stop(signal.SIGTERM, None)
+    with pytest.raises(KeyboardInterrupt) as exc:
+        _StopOnce()(signal.SIGINT, None)
+    assert not isinstance(exc.value, Terminated)
+
+
+def test_a_bus_closes_its_session_when_an_undeclare_is_cut_short() -> None:
+    from shared.bus import Bus, BusConfig
+
+    bus = Bus(BusConfig(mode="peer", listen=("tcp/127.0.0.1:0",)), "cut")
+    bus.subscribe_direct(bus.key("test/cut"), "cut", lambda tag, payload: None)
+
+    class Interrupted:
+        def undeclare(self) -> None:
+            raise KeyboardInterrupt
+
+    bus._subs.insert(0, Interrupted())
+    with pytest.raises(KeyboardInterrupt):
+        bus.close()
+    assert bus.session.is_closed()
+
+
+@pytest.mark.multiproc
+@pytest.mark.parametrize("delay_s", [1.0, 1.8, 2.2, 2.6, 3.0, 3.6])
+def test_ctrl_c_then_sigterm_at_any_moment_ends_the_run(
+    tmp_path: Path, no_orphans: None, delay_s: float
+) -> None:
+    """A cluster sweep interrupted sends its runs SIGINT and, as the worker dies, SIGTERM. A
+    second signal in the middle of the clean-up used to skip the router's close, and its
+    callback thread then held `hil run` at exit for ever (found with the runs of a cluster
+    sweep still alive an hour later). The delays span start-up, the run (0.5 s) and its end."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "nominal", "--duration", "5", "--group", "all",
+         "--quiet", "--out", str(out)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(delay_s)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)  # liveness only: it exits, or it hangs
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+            pytest.fail(f"hil run did not exit after SIGINT and SIGTERM at {delay_s} s")
+    assert "Traceback" not in err, err
+    assert proc.returncode in (0, 130, 143, -signal.SIGTERM), (proc.returncode, err)

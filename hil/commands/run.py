@@ -244,8 +244,14 @@ def run(args: argparse.Namespace) -> int:
     )
     # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
     # stopped and metrics.json says the run was cut short.
-    signal.signal(signal.SIGTERM, _terminated)
-    return _execute(args, plan)
+    stop = _StopOnce()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        return _execute(args, plan)
+    except KeyboardInterrupt as exc:  # before the run's own handling began: nothing to stop
+        print(f"hil run: {str(exc) or 'interrupted'} before the run started", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
 
 
 class _UsageError(Exception):
@@ -419,8 +425,25 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM reached the launcher."""
 
 
-def _terminated(signum: int, frame: object) -> None:
-    raise Terminated("terminated by SIGTERM")
+class _StopOnce:
+    """The handler of SIGINT and SIGTERM: the first one raises (KeyboardInterrupt, or
+    :class:`Terminated`), and the run stops every service, closes its router and writes its
+    cut-short metrics; any later one is ignored. A second signal raised in the middle of that
+    clean-up cut it short and left the router's session open, and its callback thread then
+    held the process at exit for ever (a cluster sweep interrupted: the worker's SIGINT, then
+    the worker's death's SIGTERM). The clean-up is bounded (services get SIGKILL after their
+    grace period); SIGKILL still ends the launcher at once."""
+
+    def __init__(self) -> None:
+        self.stopping = False
+
+    def __call__(self, signum: int, frame: object) -> None:
+        if self.stopping:
+            return
+        self.stopping = True
+        if signum == signal.SIGTERM:
+            raise Terminated("terminated by SIGTERM")
+        raise KeyboardInterrupt
 
 
 def _print_shadow(out: Path) -> None:

@@ -19,6 +19,7 @@ process of the run is left behind. The result is a :class:`~hil.harness.run_reco
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -289,16 +290,15 @@ class Launcher:
             attach_partial(exc, self._partial_record())
             raise
         finally:
-            self.spawner.stop_all()
-            if self.run_secret is not None:
-                self.run_secret.close()
-            if self.router is not None:
-                try:
-                    self.router.close()
-                except Exception as exc:  # closing must never mask the run's own error
-                    log.warning("closing the router session failed: %s", exc)
-            if self.secure is not None:
-                self.secure.close()  # an ephemeral set's private keys end with the run
+            # Every step runs even when one is cut short (Ctrl-C during the clean-up): a router
+            # session left open keeps its callback thread, which holds the process at exit.
+            with contextlib.ExitStack() as steps:  # run last to first
+                if self.secure is not None:
+                    steps.callback(self.secure.close)  # an ephemeral set's keys end here
+                steps.callback(self._close_router)
+                if self.run_secret is not None:
+                    steps.callback(self.run_secret.close)
+                steps.callback(self.spawner.stop_all)
         messages, per_vehicle, bad = self.collectors.messages()
         return RunRecord(
             messages=messages,
@@ -322,6 +322,14 @@ class Launcher:
                 "ticks_resent": self.clock.resends,
             },
         )
+
+    def _close_router(self) -> None:
+        if self.router is None:
+            return
+        try:
+            self.router.close()
+        except Exception as exc:  # closing must never mask the run's own error
+            log.warning("closing the router session failed: %s", exc)
 
     def _partial_record(self) -> RunRecord:
         """What a run cut short has counted so far: the services' last status (asked now,
