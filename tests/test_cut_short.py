@@ -199,4 +199,7 @@ def test_ctrl_c_then_sigterm_at_any_moment_ends_the_run(
             proc.wait()
             pytest.fail(f"hil run did not exit after SIGINT and SIGTERM at {delay_s} s")
     assert "Traceback" not in err, err
-    assert proc.returncode in (0, 130, 143, -signal.SIGTERM), (proc.returncode, err)
+    # 130 / 143: stopped by the signal; 0, or killed by it: the run had ended and the process
+    # was already exiting (Python's handlers gone) when it came.
+    assert proc.returncode in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM), (
+        proc.returncode, err)

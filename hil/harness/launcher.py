@@ -60,6 +60,13 @@ def ros2_observers(opts: RunOptions, clock: str) -> dict[str, tuple[str, ...]]:
     return {OBSERVER_NAME: OBSERVER_SAME_TICK}
 
 
+def _close_router(router: Router) -> None:
+    try:
+        router.close()
+    except Exception as exc:  # closing must never mask the run's own error
+        log.warning("closing the router session failed: %s", exc)
+
+
 class Launcher:
     """One run: see the module docstring. Use :meth:`run`, which always cleans up."""
 
@@ -295,7 +302,8 @@ class Launcher:
             with contextlib.ExitStack() as steps:  # run last to first
                 if self.secure is not None:
                     steps.callback(self.secure.close)  # an ephemeral set's keys end here
-                steps.callback(self._close_router)
+                if self.router is not None:
+                    steps.callback(_close_router, self.router)
                 if self.run_secret is not None:
                     steps.callback(self.run_secret.close)
                 steps.callback(self.spawner.stop_all)
@@ -322,14 +330,6 @@ class Launcher:
                 "ticks_resent": self.clock.resends,
             },
         )
-
-    def _close_router(self) -> None:
-        if self.router is None:
-            return
-        try:
-            self.router.close()
-        except Exception as exc:  # closing must never mask the run's own error
-            log.warning("closing the router session failed: %s", exc)
 
     def _partial_record(self) -> RunRecord:
         """What a run cut short has counted so far: the services' last status (asked now,
