@@ -169,14 +169,15 @@ def test_a_bus_closes_its_session_when_an_undeclare_is_cut_short() -> None:
 
 
 @pytest.mark.multiproc
-@pytest.mark.parametrize("delay_s", [1.0, 1.8, 2.2, 2.6, 3.0, 3.6])
+@pytest.mark.parametrize("delay_s", [0.0, 0.6, 1.2, 1.6, 2.0, 2.6])
 def test_ctrl_c_then_sigterm_at_any_moment_ends_the_run(
     tmp_path: Path, no_orphans: None, delay_s: float
 ) -> None:
     """A cluster sweep interrupted sends its runs SIGINT and, as the worker dies, SIGTERM. A
     second signal in the middle of the clean-up used to skip the router's close, and its
     callback thread then held `hil run` at exit for ever (found with the runs of a cluster
-    sweep still alive an hour later). The delays span start-up, the run (0.5 s) and its end."""
+    sweep still alive an hour later). The delays, from the run's first line, span start-up,
+    the run (0.5 s) and its end."""
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "nominal", "--duration", "5", "--group", "all",
@@ -187,6 +188,9 @@ def test_ctrl_c_then_sigterm_at_any_moment_ends_the_run(
         text=True,
     )  # fmt: skip
     try:
+        assert proc.stderr is not None
+        first = proc.stderr.readline()  # printed once the command's handlers are in place
+        assert first.startswith("hil run: nominal"), first
         time.sleep(delay_s)
         proc.send_signal(signal.SIGINT)
         time.sleep(0.05)

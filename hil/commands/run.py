@@ -228,8 +228,19 @@ def _unwritable(folder: Path) -> str | None:
 def run(args: argparse.Namespace) -> int:
     # A shell starts a background job (`hil run ... &` in a script) with SIGINT ignored, and
     # Python then keeps it ignored: Ctrl-C (or `kill -INT`) would not stop the run. Ctrl-C
-    # ends it as it does a foreground one: every service stopped, metrics marked cut short.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # ends it as it does a foreground one, and SIGTERM (a CI job cancelled, `kill`) as Ctrl-C
+    # does: every service stopped, metrics.json marked cut short.
+    stop = _StopOnce()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        return _plan_and_execute(args)
+    except KeyboardInterrupt as exc:  # before the run's own handling began: nothing to stop
+        print(f"hil run: {str(exc) or 'interrupted'} before the run started", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+
+
+def _plan_and_execute(args: argparse.Namespace) -> int:
     problem = precheck(args)
     if problem:
         print(f"hil run: {problem}", file=sys.stderr)
@@ -242,16 +253,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"hil run: {plan.sc.name}, {plan.sc.clock} clock ({plan.why})", file=sys.stderr, flush=True
     )
-    # SIGTERM (a CI job cancelled, `kill`) ends the run as Ctrl-C does: every service is
-    # stopped and metrics.json says the run was cut short.
-    stop = _StopOnce()
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
-    try:
-        return _execute(args, plan)
-    except KeyboardInterrupt as exc:  # before the run's own handling began: nothing to stop
-        print(f"hil run: {str(exc) or 'interrupted'} before the run started", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
+    return _execute(args, plan)
 
 
 class _UsageError(Exception):
