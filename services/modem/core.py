@@ -441,7 +441,7 @@ def _calibrate_cached(cfg: OpticalLinkConfig) -> float:
     hi = 1.0
     while excess(hi) > 0.0:
         hi *= 4.0
-    return float(_brentq(excess, 0.0, hi, xtol=1e-14, rtol=1e-13, maxiter=200))
+    return _brentq(excess, 0.0, hi, xtol=1e-14, rtol=1e-13, maxiter=200)
 
 
 def calibrate_background_radiance(cfg: OpticalLinkConfig) -> float:
@@ -583,7 +583,7 @@ def solve_cone(cfg: OpticalLinkConfig) -> Cone:
         raise ValueError("target_bitrate_bps: not reachable even at 1 mm on axis")
     while excess(hi) > 0.0:
         hi *= 2.0
-    d_c = float(_brentq(excess, lo, hi, xtol=1e-12, rtol=1e-13, maxiter=200))
+    d_c = _brentq(excess, lo, hi, xtol=1e-12, rtol=1e-13, maxiter=200)
     return Cone(d_c_m=d_c, half_angle_rad=cfg.psi_c_rad)
 
 
